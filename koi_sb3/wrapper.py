@@ -1,0 +1,139 @@
+"""KOIRewardWrapper: rewrites each episode's rewards with OT against demonstrations.
+
+Example:
+    >>> import gymnasium as gym, numpy as np
+    >>> from koi_sb3.demos import Demonstration
+    >>> env = gym.make("Pendulum-v1", max_episode_steps=20)
+    >>> demo = Demonstration(np.random.default_rng(0).normal(size=(21, 3)), np.zeros((20, 1)))
+    >>> env = KOIRewardWrapper(env, [demo])
+    >>> _ = env.reset(seed=0)
+    >>> for _ in range(20):
+    ...     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    >>> info["koi"]["rewards"].shape, reward
+    ((20,), 0.0)
+
+Notes:
+    During an episode every step returns reward 0 (or the env's own reward with
+    ``step_reward="env"``); the OT rewards of the whole episode arrive in the
+    final step's ``info["koi"]``. :class:`koi_sb3.KOIDDPG` writes them into its
+    replay buffer before any of those transitions can be sampled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Literal, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from koi_sb3.demos import Demonstration
+from koi_sb3.features import Featurizer
+from koi_sb3.rewards import RewardScaler, best_demo_rewards
+
+__all__ = ["KOIRewardWrapper"]
+
+
+class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
+    """Buffers each episode and, at its end, computes KOI (or ROT) rewards with OT.
+
+    Args:
+        env: any gymnasium env with a Box or flattenable (Dict, Tuple) observation space.
+        demos: demonstrations; their ``observations`` must be the env's observations,
+            flattened with ``gymnasium.spaces.flatten`` for non-Box spaces.
+        expert_weights: one marginal ``(N_k + 1,)`` per demo (e.g. ``KeyStates.weights``);
+            None gives ROT's uniform marginal.
+        featurizer: ``(T, d) -> (T, f)`` applied to agent and expert states alike
+            (e.g. :class:`koi_sb3.features.Standardizer`); raw observations when None.
+        reward_scale: a :class:`RewardScaler`, a fixed float scale, or None for the
+            default (auto: the first episode sums to -10).
+        step_reward: what each step returns during the episode: ``"zero"`` or the env's ``"env"`` reward.
+        reg, max_iter: Sinkhorn settings (0.01 and 100 in the public code).
+        info_key: where the episode result goes in the final step's info.
+
+    The final step's ``info[info_key]`` holds ``rewards`` ``(T,)`` (scaled, one per
+    step of the episode), ``raw_rewards`` (unscaled), ``scale``, ``demo_index``
+    (the best-matching demo) and ``total_cost``.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        demos: Sequence[Demonstration],
+        expert_weights: Sequence[np.ndarray | None] | None = None,
+        *,
+        featurizer: Featurizer | None = None,
+        reward_scale: RewardScaler | float | None = None,
+        step_reward: Literal["zero", "env"] = "zero",
+        reg: float = 0.01,
+        max_iter: int = 100,
+        info_key: str = "koi",
+    ) -> None:
+        super().__init__(env)
+        if len(demos) == 0:
+            raise ValueError("KOIRewardWrapper needs at least one demonstration in `demos`")
+        if step_reward not in ("zero", "env"):
+            raise ValueError(f"`step_reward` must be 'zero' or 'env', got {step_reward!r}")
+        space = env.observation_space
+        if not isinstance(space, spaces.Box):
+            try:
+                spaces.flatdim(space)
+            except (NotImplementedError, ValueError, TypeError) as error:
+                raise ValueError(
+                    f"KOIRewardWrapper needs a Box or flattenable observation space, got {space}"
+                ) from error
+        obs_dim = spaces.flatdim(space)
+        for k, demo in enumerate(demos):
+            if demo.observations.shape[1] != obs_dim:
+                raise ValueError(
+                    f"demo {k} has {demo.observations.shape[1]} values per observation but the env's "
+                    f"flattened observations have {obs_dim}"
+                )
+        if expert_weights is not None and len(expert_weights) != len(demos):
+            raise ValueError(f"got {len(demos)} demos but {len(expert_weights)} expert weight arrays")
+        self.featurizer = featurizer
+        self.expert_features = [self._featurize(np.asarray(d.observations)) for d in demos]
+        self.expert_weights = list(expert_weights) if expert_weights is not None else [None] * len(demos)
+        self.scaler = reward_scale if isinstance(reward_scale, RewardScaler) else RewardScaler(
+            fixed_scale=None if reward_scale is None else float(reward_scale))
+        self.step_reward = step_reward
+        self.reg, self.max_iter = reg, max_iter
+        self.info_key = info_key
+        self._episode: list[np.ndarray] = []
+
+    def _featurize(self, observations: np.ndarray) -> np.ndarray:
+        observations = np.asarray(observations, dtype=np.float64)
+        return observations if self.featurizer is None else np.asarray(self.featurizer(observations))
+
+    def _flatten(self, observation: Any) -> np.ndarray:
+        if isinstance(self.observation_space, spaces.Box):
+            return np.asarray(observation, dtype=np.float64).reshape(-1)
+        return np.asarray(spaces.flatten(self.observation_space, observation), dtype=np.float64)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        # A reset in the middle of an episode discards the partial episode.
+        self._episode = []
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        observation, env_reward, terminated, truncated, info = self.env.step(action)
+        self._episode.append(self._flatten(observation))
+        if terminated or truncated:
+            info = {**info, self.info_key: self.episode_rewards(np.stack(self._episode))}
+            self._episode = []
+        reward = float(env_reward) if self.step_reward == "env" else 0.0
+        return observation, reward, terminated, truncated, info
+
+    def episode_rewards(self, observations: np.ndarray) -> dict[str, Any]:
+        """OT rewards of one episode of flattened observations ``(T, d)`` (the states reached)."""
+        match = best_demo_rewards(self._featurize(observations), self.expert_features, self.expert_weights,
+                                  reg=self.reg, max_iter=self.max_iter)
+        scaled = self.scaler(match.rewards)
+        return {
+            "rewards": scaled.astype(np.float32),
+            "raw_rewards": match.rewards,
+            "scale": float(self.scaler.scale or 1.0),
+            "demo_index": match.demo_index,
+            "total_cost": match.result.total_cost,
+        }

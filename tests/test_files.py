@@ -1,0 +1,17 @@
+import pytest
+
+from koi_sb3._files import atomic_write, atomic_write_text
+
+
+def test_failure_mid_write_keeps_old_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "out.bin"
+    atomic_write_text(path, "old")
+
+    def write_then_fail(file):
+        file.write(b"half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(path, write_then_fail)
+    assert path.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.bin"]

@@ -1,0 +1,120 @@
+import numpy as np
+import ot
+import pytest
+
+from koi_sb3.rewards import RewardScaler, best_demo_rewards, cosine_cost, ot_rewards
+
+
+def test_plan_marginals_equal_the_weights_when_converged():
+    rng = np.random.default_rng(0)
+    agent, expert = rng.normal(size=(30, 5)), rng.normal(size=(40, 5))
+    weights = rng.uniform(0.5, 1.5, size=40)
+    weights /= weights.sum()
+    result = ot_rewards(agent, expert, weights, reg=0.1, max_iter=5000)
+    np.testing.assert_allclose(result.plan.sum(axis=1), 1 / 30, atol=1e-9)
+    np.testing.assert_allclose(result.plan.sum(axis=0), weights, atol=1e-8)
+    assert result.marginal_error < 1e-7
+
+
+def test_agent_marginal_is_exact_and_error_reported_at_public_settings():
+    rng = np.random.default_rng(1)
+    result = ot_rewards(rng.normal(size=(150, 39)), rng.normal(size=(100, 39)))
+    np.testing.assert_allclose(result.plan.sum(axis=1), 1 / 150, atol=1e-12)
+    assert np.isclose(result.marginal_error, np.abs(result.plan.sum(axis=0) - 1 / 100).sum())
+
+
+def test_matches_pot_reference_exactly():
+    rng = np.random.default_rng(2)
+    agent, expert = rng.normal(size=(25, 6)), rng.normal(size=(35, 6))
+    weights = rng.dirichlet(np.ones(35))
+    result = ot_rewards(agent, expert, weights)
+    cost = 1 - (agent / np.linalg.norm(agent, axis=1, keepdims=True)) @ (
+        expert / np.linalg.norm(expert, axis=1, keepdims=True)).T
+    plan = ot.sinkhorn(np.full(25, 1 / 25), weights, cost, 0.01, numItermax=100)
+    np.testing.assert_allclose(result.rewards, -(plan * cost).sum(axis=1), atol=1e-10)
+
+
+def test_rewards_are_non_positive_and_total_cost_consistent():
+    rng = np.random.default_rng(3)
+    result = ot_rewards(rng.normal(size=(20, 4)), rng.normal(size=(20, 4)))
+    assert (result.rewards <= 0).all()
+    assert np.isclose(result.total_cost, -result.rewards.sum())
+    assert ((result.cost >= 0) & (result.cost <= 2)).all()
+
+
+def test_copy_of_demo_scores_higher_than_perturbed_episode():
+    rng = np.random.default_rng(4)
+    expert = np.cumsum(rng.normal(size=(50, 3)), axis=0)
+    perturbed = expert + rng.normal(scale=2.0, size=expert.shape)
+    assert ot_rewards(expert, expert).rewards.sum() > ot_rewards(perturbed, expert).rewards.sum()
+
+
+def test_one_step_episode_is_defined():
+    expert = np.eye(4)
+    result = ot_rewards(expert[:1], expert)
+    assert result.rewards.shape == (1,) and np.isfinite(result.rewards).all()
+
+
+def test_zero_norm_rows_have_distance_one():
+    cost = cosine_cost(np.zeros((2, 3)), np.array([[1.0, 0, 0], [0, 0, 0]]))
+    np.testing.assert_array_equal(cost, np.ones((2, 2)))
+    assert np.isfinite(ot_rewards(np.zeros((3, 3)), np.eye(3)).rewards).all()
+
+
+@pytest.mark.parametrize(
+    ("agent", "expert", "message"),
+    [
+        (np.array([[np.nan, 1.0]]), np.ones((2, 2)), "`agent` holds a NaN or inf"),
+        (np.ones((2, 2)), np.array([[np.inf, 1.0]]), "`expert` holds a NaN or inf"),
+        (np.ones((2, 3)), np.ones((2, 2)), "featurized the same way"),
+        (np.ones((0, 2)), np.ones((2, 2)), "at least one step"),
+        (np.ones(3), np.ones((2, 3)), "2-D array"),
+    ],
+)
+def test_bad_features_are_named(agent, expert, message):
+    with pytest.raises(ValueError, match=message):
+        ot_rewards(agent, expert)
+
+
+@pytest.mark.parametrize(
+    ("weights", "message"),
+    [(np.ones(3) / 3, r"shape \(4,\)"), (np.array([0.5, 0.5, 0.5, -0.5]), "non-negative"),
+     (np.ones(4), "sum to 1")],
+)
+def test_bad_weights_are_named(weights, message):
+    with pytest.raises(ValueError, match=message):
+        ot_rewards(np.eye(4), np.eye(4), weights)
+
+
+def test_bad_solver_settings():
+    with pytest.raises(ValueError, match="reg"):
+        ot_rewards(np.eye(2), np.eye(2), reg=0)
+    with pytest.raises(ValueError, match="max_iter"):
+        ot_rewards(np.eye(2), np.eye(2), max_iter=0)
+
+
+def test_best_demo_keeps_highest_summed_reward():
+    rng = np.random.default_rng(5)
+    demos = [rng.normal(size=(30, 4)) for _ in range(3)]
+    match = best_demo_rewards(demos[2] + 0.01, demos)
+    assert match.demo_index == 2
+    assert match.summed_rewards.argmax() == 2
+    np.testing.assert_allclose(match.rewards, ot_rewards(demos[2] + 0.01, demos[2]).rewards)
+
+
+def test_best_demo_errors():
+    with pytest.raises(ValueError, match="at least one demonstration"):
+        best_demo_rewards(np.eye(2), [])
+    with pytest.raises(ValueError, match="expert weight arrays"):
+        best_demo_rewards(np.eye(2), [np.eye(2)], [None, None])
+
+
+def test_reward_scaler_fixes_scale_after_first_episode():
+    scaler = RewardScaler(target=10.0)
+    first = scaler(np.array([-1.0, -3.0]))
+    assert np.isclose(first.sum(), -10.0)
+    assert scaler.scale == 2.5
+    np.testing.assert_allclose(scaler(np.array([-2.0])), [-5.0])
+    assert RewardScaler(fixed_scale=3.0)(np.array([-1.0]))[0] == -3.0
+    with pytest.raises(ValueError, match="fixed_scale"):
+        RewardScaler(fixed_scale=-1.0)
