@@ -1,0 +1,340 @@
+"""KOIDDPG: SB3's DDPG with BC pretraining, a Q-filtered BC regulariser and episode-end OT rewards.
+
+What changes from :class:`stable_baselines3.DDPG`, and why:
+
+* ``train()``: the actor loss becomes
+  ``-(1 - lam) * Q(s, pi(s)) + alpha * lam * ||a_d - pi(s_d)||`` (ROT / KOI);
+  TD3's ``train`` computes the actor loss inline, so it is overridden whole,
+  with the critic update unchanged.
+* The replay buffer is :class:`koi_sb3.buffers.EpisodeRewardReplayBuffer`: it
+  samples only transitions whose OT rewards have arrived, with n-step returns.
+* ``_sample_action``: no uniform-random warm-up by default (the BC policy acts
+  from the first step, as in the public code); ``learning_starts`` only delays updates.
+* :meth:`KOIDDPG.pretrain_bc` fits the actor to the demos before ``learn``.
+
+Example:
+    >>> import gymnasium as gym, numpy as np
+    >>> from koi_sb3 import KOIRewardWrapper
+    >>> from koi_sb3.demos import Demonstration
+    >>> demo = Demonstration(np.zeros((11, 3)) + 0.5, np.zeros((10, 1)))
+    >>> env = KOIRewardWrapper(gym.make("Pendulum-v1", max_episode_steps=10), [demo])
+    >>> model = KOIDDPG("MlpPolicy", env, demos=[demo], learning_starts=10, batch_size=8, seed=0)
+    >>> _ = model.pretrain_bc(steps=5, batch_size=4)
+    >>> _ = model.learn(40)
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import deque
+from collections.abc import Sequence
+from typing import Any, Literal, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import DDPG
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import polyak_update
+from torch.nn import functional as F
+
+from koi_sb3.buffers import EpisodeRewardReplayBuffer
+from koi_sb3.demos import Demonstration
+
+__all__ = ["BC_WEIGHT_MODES", "KOIDDPG"]
+
+BCWeightMode = Literal["qfilter", "constant", "linear", "off"]
+BC_WEIGHT_MODES: tuple[str, ...] = ("qfilter", "constant", "linear", "off")
+SelfKOIDDPG = TypeVar("SelfKOIDDPG", bound="KOIDDPG")
+
+
+class KOIDDPG(DDPG):
+    """DDPG for online imitation from a behaviour-cloned start (the paper's learning paradigm).
+
+    Args:
+        policy, env: as in SB3's DDPG; wrap the env in :class:`koi_sb3.KOIRewardWrapper`.
+        demos: demonstrations for BC pretraining and the BC regulariser.
+        bc_weight_mode: how ``lam`` is chosen: ``"qfilter"`` (the paper: batch fraction
+            where ``Q(s, pi_bc(s)) > Q(s, pi(s))``), ``"constant"`` (``bc_constant``; the
+            paper's real robot used 0.9), ``"linear"`` (``bc_linear_schedule``), ``"off"``
+            (plain DDPG actor loss from the BC start: the public code's default).
+        bc_alpha: weight of the BC term (0.03).
+        bc_constant: ``lam`` for ``"constant"``.
+        bc_linear_schedule: ``(start, end, env_steps)`` for ``"linear"``: ``lam`` goes from
+            ``start`` to ``end`` over that many env steps (the paper's linear(1, 0.1, 20000)).
+        exploration_std: std of the Gaussian exploration noise on [-1, 1] actions (0.1).
+        random_warmup: take uniform random actions before ``learning_starts`` (SB3's
+            default behaviour); False lets the (BC) policy act from the start.
+        success_bonus: added to each step's reward in a successful episode.
+        reward_info_key: the info key with the episode's rewards (see the buffer); None
+            lets the learner write rewards itself.
+        n_steps: n-step returns (3); kept by the replay buffer (``model.replay_buffer.n_steps``).
+        Other arguments: as in SB3's DDPG, with the paper's defaults (lr 1e-4, buffer
+        150000, batch 256, tau 0.01, gamma 0.99, an update every 2 env steps).
+        ``policy_kwargs`` defaults to two 256-unit layers (about 5x faster on a CPU than
+        the paper's 1024) and two Q heads with a min target (the public code); pass
+        ``{"net_arch": [1024, 1024]}`` for the paper's size.
+    """
+
+    def __init__(
+        self,
+        policy: str | type,
+        env: GymEnv | str,
+        demos: Sequence[Demonstration] = (),
+        *,
+        bc_weight_mode: BCWeightMode = "qfilter",
+        bc_alpha: float = 0.03,
+        bc_constant: float = 0.9,
+        bc_linear_schedule: tuple[float, float, int] = (1.0, 0.1, 20_000),
+        exploration_std: float = 0.1,
+        random_warmup: bool = False,
+        success_bonus: float = 0.0,
+        reward_info_key: str | None = "koi",
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 150_000,
+        learning_starts: int = 1000,
+        batch_size: int = 256,
+        tau: float = 0.01,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 2,
+        gradient_steps: int = 1,
+        n_steps: int = 3,
+        action_noise: ActionNoise | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        if bc_weight_mode not in BC_WEIGHT_MODES:
+            raise ValueError(f"unknown bc_weight_mode {bc_weight_mode!r}; choose one of {list(BC_WEIGHT_MODES)}")
+        if bc_alpha < 0:
+            raise ValueError(f"`bc_alpha` must be >= 0, got {bc_alpha}")
+        if not 0.0 <= bc_constant <= 1.0:
+            raise ValueError(f"`bc_constant` must be in [0, 1], got {bc_constant}")
+        if exploration_std < 0:
+            raise ValueError(f"`exploration_std` must be >= 0, got {exploration_std}")
+        policy_kwargs = {"net_arch": [256, 256], "n_critics": 2, **(policy_kwargs or {})}
+        super().__init__(
+            policy, env, learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,
+            batch_size=batch_size, tau=tau, gamma=gamma, train_freq=train_freq, gradient_steps=gradient_steps,
+            action_noise=action_noise, replay_buffer_class=EpisodeRewardReplayBuffer,
+            replay_buffer_kwargs={"n_steps": n_steps, "gamma": gamma, "info_key": reward_info_key,
+                                  "success_bonus": success_bonus},
+            policy_kwargs=policy_kwargs, tensorboard_log=tensorboard_log, verbose=verbose, seed=seed,
+            device=device, _init_setup_model=False,
+        )
+        self.bc_weight_mode = bc_weight_mode
+        self.bc_alpha = bc_alpha
+        self.bc_constant = bc_constant
+        self.bc_linear_schedule = tuple(bc_linear_schedule)
+        self.exploration_std = exploration_std
+        self.random_warmup = random_warmup
+        self._pending_demos = list(demos)
+        if _init_setup_model:
+            self._setup_model()
+
+    # ---- model set-up, saving -----------------------------------------------------------------
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if not isinstance(self.action_space, spaces.Box):
+            raise ValueError(f"KOIDDPG needs a Box action space, got {self.action_space}")
+        if self.action_noise is None and self.exploration_std > 0:
+            dim = int(np.prod(self.action_space.shape))
+            self.action_noise = NormalActionNoise(np.zeros(dim), self.exploration_std * np.ones(dim))
+        # The frozen BC actor for the Q-filter; a copy of the actor until pretrain_bc runs.
+        self.bc_actor = copy.deepcopy(self.actor)
+        self.bc_actor.requires_grad_(False)
+        self.bc_actor.set_training_mode(False)
+        obs_dim = int(np.prod(self.observation_space.shape or (0,)))
+        act_dim = int(np.prod(self.action_space.shape))
+        self.demo_observations = th.zeros((0, obs_dim), device=self.device)
+        self.demo_actions = th.zeros((0, act_dim), device=self.device)
+        self.ot_episode_rewards: deque[float] = deque(maxlen=100)
+        self.chosen_demos: deque[int] = deque(maxlen=100)
+        pending = getattr(self, "_pending_demos", [])
+        if pending:
+            self.set_demos(pending)
+        self._pending_demos = []
+
+    def _excluded_save_params(self) -> list[str]:
+        # Demos and the BC actor travel as torch state (below), never inside the pickled data.
+        return [*super()._excluded_save_params(), "bc_actor", "demo_observations", "demo_actions",
+                "_pending_demos", "ot_episode_rewards", "chosen_demos"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        return [*state_dicts, "bc_actor"], [*variables, "demo_observations", "demo_actions"]
+
+    def set_demos(self, demos: Sequence[Demonstration]) -> None:
+        """Use these demonstrations' (observation, action) pairs for BC and the regulariser."""
+        assert isinstance(self.action_space, spaces.Box)
+        observations, actions = [], []
+        for k, demo in enumerate(demos):
+            obs = np.asarray(demo.observations[:-1], dtype=np.float32).reshape(demo.num_steps, -1)
+            if obs.shape[1] != self.demo_observations.shape[1]:
+                raise ValueError(f"demo {k} observations have {obs.shape[1]} values, the policy expects "
+                                 f"{self.demo_observations.shape[1]}")
+            act = np.clip(np.asarray(demo.actions, dtype=np.float32), self.action_space.low, self.action_space.high)
+            if act.shape[1] != self.demo_actions.shape[1]:
+                raise ValueError(f"demo {k} actions have {act.shape[1]} values, the action space has "
+                                 f"{self.demo_actions.shape[1]}")
+            observations.append(obs)
+            actions.append(self.policy.scale_action(act))
+        self.demo_observations = th.as_tensor(np.concatenate(observations), device=self.device)
+        self.demo_actions = th.as_tensor(np.concatenate(actions), dtype=th.float32, device=self.device)
+
+    # ---- behaviour cloning ----------------------------------------------------------------------
+
+    def pretrain_bc(self, steps: int = 2000, batch_size: int = 256, learning_rate: float = 1e-4,
+                    progress_bar: bool = False) -> list[float]:
+        """Fit the actor to the demos with an MSE loss (the paper's L_BC).
+
+        Afterwards the actor target equals the actor and the frozen BC actor (used by the
+        Q-filter) is this policy. Returns the loss of every step; when a logger is set
+        (``set_logger``) the loss is recorded as ``bc/loss`` every 100 steps.
+        """
+        if len(self.demo_observations) == 0:
+            raise ValueError("pretrain_bc needs demonstrations: pass `demos=` or call set_demos() first")
+        if steps < 0 or batch_size < 1:
+            raise ValueError(f"`steps` must be >= 0 and `batch_size` >= 1, got {steps} and {batch_size}")
+        optimizer = th.optim.Adam(self.actor.parameters(), lr=learning_rate)
+        self.actor.set_training_mode(True)
+        losses: list[float] = []
+        iterator: Any = range(steps)
+        if progress_bar:
+            from rich.progress import track
+
+            iterator = track(iterator, description="BC pretraining")
+        for step in iterator:
+            index = th.randint(len(self.demo_observations), (batch_size,), device=self.device)
+            loss = F.mse_loss(self.actor(self.demo_observations[index]), self.demo_actions[index])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+            if self._custom_logger and (step + 1) % 100 == 0:
+                self.logger.record("bc/loss", float(np.mean(losses[-100:])))
+                self.logger.record("bc/step", step + 1)
+                self.logger.dump(step + 1)
+        self.actor.set_training_mode(False)
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        self.bc_actor.load_state_dict(self.actor.state_dict())
+        return losses
+
+    def demo_mse(self) -> float:
+        """Mean squared error of the actor on the demos' (scaled) actions."""
+        with th.no_grad():
+            return float(F.mse_loss(self.actor(self.demo_observations), self.demo_actions))
+
+    # ---- the actor loss ---------------------------------------------------------------------------
+
+    def bc_weight(self, observations: th.Tensor, q_policy: th.Tensor) -> th.Tensor:
+        """``lam`` for a batch: see ``bc_weight_mode``. ``q_policy`` is ``Q(s, pi(s))``, ``(B, 1)``."""
+        if self.bc_weight_mode == "off" or len(self.demo_observations) == 0:
+            return th.zeros((), device=self.device)
+        if self.bc_weight_mode == "constant":
+            return th.tensor(self.bc_constant, device=self.device)
+        if self.bc_weight_mode == "linear":
+            start, end, duration = self.bc_linear_schedule
+            progress = min(1.0, self.num_timesteps / max(float(duration), 1.0))
+            return th.tensor(start + (end - start) * progress, device=self.device)
+        with th.no_grad():
+            q_bc = self.critic.q1_forward(observations, self.bc_actor(observations))
+            return (q_bc > q_policy.detach()).float().mean()
+
+    def actor_loss(self, observations: th.Tensor) -> tuple[th.Tensor, dict[str, float]]:
+        """``-(1 - lam) Q(s, pi(s)) + alpha lam ||a_d - pi(s_d)||`` on a replay batch of observations."""
+        q_policy = self.critic.q1_forward(observations, self.actor(observations))
+        lam = self.bc_weight(observations, q_policy)
+        loss = -(1.0 - lam) * q_policy.mean()
+        stats = {"lambda": float(lam), "q_policy": q_policy.detach().mean().item()}
+        if float(lam) > 0 and self.bc_alpha > 0:
+            index = th.randint(len(self.demo_observations), (observations.shape[0],), device=self.device)
+            error = self.demo_actions[index] - self.actor(self.demo_observations[index])
+            bc_loss = th.linalg.vector_norm(error, dim=1).mean()
+            loss = loss + self.bc_alpha * lam * bc_loss
+            stats["bc_loss"] = bc_loss.item()
+        return loss, stats
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
+        if self.replay_buffer.num_ready == 0:
+            return  # no episode has finished yet: there is no reward to learn from
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+        actor_losses, critic_losses, stats_log = [], [], []
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+            with th.no_grad():
+                noise = replay_data.actions.clone().data.normal_(0, self.target_policy_noise)
+                noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
+                next_actions = (self.actor_target(replay_data.next_observations) + noise).clamp(-1, 1)
+                next_q_values = th.cat(self.critic_target(replay_data.next_observations, next_actions), dim=1)
+                next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
+                target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
+            current_q_values = self.critic(replay_data.observations, replay_data.actions)
+            critic_loss = th.stack([F.mse_loss(q, target_q_values) for q in current_q_values]).sum()
+            critic_losses.append(critic_loss.item())
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+
+            if self._n_updates % self.policy_delay == 0:
+                actor_loss, stats = self.actor_loss(replay_data.observations)
+                actor_losses.append(actor_loss.item())
+                stats_log.append(stats)
+                self.actor.optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor.optimizer.step()
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+                polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
+                polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
+
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/critic_loss", np.mean(critic_losses))
+        if actor_losses:
+            self.logger.record("train/actor_loss", np.mean(actor_losses))
+            for key in stats_log[0]:
+                self.logger.record(f"train/{key}", np.mean([s[key] for s in stats_log if key in s]))
+
+    # ---- rollouts ---------------------------------------------------------------------------------
+
+    def _sample_action(self, learning_starts: int, action_noise: ActionNoise | None = None,
+                       n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        return super()._sample_action(learning_starts if self.random_warmup else 0, action_noise, n_envs)
+
+    def _setup_learn(self, total_timesteps: int, callback: MaybeCallback = None, reset_num_timesteps: bool = True,
+                     tb_log_name: str = "run", progress_bar: bool = False) -> tuple[int, Any]:
+        envs_will_reset = reset_num_timesteps or self._last_obs is None
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if envs_will_reset and isinstance(self.replay_buffer, EpisodeRewardReplayBuffer):
+            self.replay_buffer.discard_open_episodes()
+        return result
+
+    def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
+        super()._update_info_buffer(infos, dones)
+        key = self.replay_buffer_kwargs.get("info_key")
+        for index, info in enumerate(infos):
+            if key and (dones is None or dones[index]) and key in info:
+                self.ot_episode_rewards.append(float(np.sum(info[key]["rewards"])))
+                self.chosen_demos.append(int(info[key].get("demo_index", 0)))
+
+    def dump_logs(self) -> None:
+        if self.ot_episode_rewards:
+            self.logger.record("rollout/ot_reward_mean", float(np.mean(self.ot_episode_rewards)))
+            self.logger.record("rollout/chosen_demo_mode", int(np.bincount(list(self.chosen_demos)).argmax()))
+        super().dump_logs()
+
+    def learn(self: SelfKOIDDPG, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 4,
+              tb_log_name: str = "KOIDDPG", reset_num_timesteps: bool = True,
+              progress_bar: bool = False) -> SelfKOIDDPG:
+        return super().learn(total_timesteps=total_timesteps, callback=callback, log_interval=log_interval,
+                             tb_log_name=tb_log_name, reset_num_timesteps=reset_num_timesteps,
+                             progress_bar=progress_bar)

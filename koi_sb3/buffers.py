@@ -1,0 +1,216 @@
+"""A replay buffer for rewards that are known only when an episode ends.
+
+Transitions go into the buffer as they happen (SB3's usual path), but each
+``(row, env)`` slot stays *pending* until its episode's OT rewards are written.
+:meth:`EpisodeRewardReplayBuffer.sample` draws only from slots that are ready,
+so no gradient step ever sees a reward that has not been written.
+
+Why n-step returns stay correct: a ready slot belongs to a finished episode,
+whose last row carries ``done``; the n-step look-ahead stops at that row, so it
+never reads a pending slot. Rows are overwritten oldest first, so a finished
+episode loses its first rows before its last one.
+
+Example:
+    >>> import numpy as np
+    >>> from gymnasium import spaces
+    >>> box = spaces.Box(-1, 1, (2,))
+    >>> buffer = EpisodeRewardReplayBuffer(10, box, box, n_envs=1, n_steps=1)
+    >>> for t in range(3):
+    ...     info = {"koi": {"rewards": np.array([-1.0, -2.0, -3.0])}} if t == 2 else {}
+    ...     buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1), np.array([t == 2]), [info])
+    >>> buffer.num_ready, buffer.rewards[:3, 0].tolist()
+    (3, [-1.0, -2.0, -3.0])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.vec_env import VecNormalize
+
+__all__ = ["EpisodeRewardReplayBuffer", "FinishedEpisode"]
+
+
+@dataclass(frozen=True)
+class FinishedEpisode:
+    """An episode waiting for rewards computed by the learner.
+
+    Attributes:
+        env_index: which env it ran in.
+        rows: ``(T,)`` buffer rows of its transitions, in time order.
+        is_success: the final step's ``info["is_success"]``.
+    """
+
+    env_index: int
+    rows: np.ndarray
+    is_success: bool
+
+
+class EpisodeRewardReplayBuffer(ReplayBuffer):
+    """SB3 replay buffer with end-of-episode reward relabelling and n-step returns.
+
+    Args:
+        buffer_size, observation_space, action_space, device, n_envs,
+        handle_timeout_termination: as in SB3's ``ReplayBuffer``.
+        n_steps: n-step returns (1 gives one-step TD targets).
+        gamma: discount for the n-step sum.
+        info_key: the final step's info key with ``{"rewards": (T,)}``
+            (:class:`koi_sb3.KOIRewardWrapper` writes ``"koi"``). None: rewards
+            come from the learner, which takes :meth:`pop_finished_episodes` and
+            calls :meth:`write_episode_rewards`.
+        success_bonus: added to every step of an episode whose final info has
+            ``is_success`` (LIBERO's +5 in the paper).
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        n_steps: int = 3,
+        gamma: float = 0.99,
+        info_key: str | None = "koi",
+        success_bonus: float = 0.0,
+    ) -> None:
+        if optimize_memory_usage:
+            raise ValueError("EpisodeRewardReplayBuffer does not support optimize_memory_usage=True")
+        if n_steps < 1:
+            raise ValueError(f"`n_steps` must be >= 1, got {n_steps}")
+        super().__init__(buffer_size, observation_space, action_space, device, n_envs,
+                         handle_timeout_termination=handle_timeout_termination)
+        self.n_steps = n_steps
+        self.gamma = gamma
+        self.info_key = info_key
+        self.success_bonus = success_bonus
+        self.ready = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        self._open_rows: list[list[int]] = [[] for _ in range(self.n_envs)]
+        self._finished: list[FinishedEpisode] = []
+
+    @property
+    def num_ready(self) -> int:
+        """How many transitions can be sampled (their rewards are written)."""
+        return int(self.ready.sum())
+
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        row = self.pos
+        for env_index, rows in enumerate(self._open_rows):
+            if len(rows) >= self.buffer_size:
+                raise ValueError(
+                    f"an episode of env {env_index} is longer than the buffer ({self.buffer_size} rows): "
+                    "its first steps would be overwritten before its rewards arrive; raise `buffer_size`"
+                )
+        super().add(obs, next_obs, action, reward, done, infos)
+        self.ready[row] = False
+        for env_index in range(self.n_envs):
+            self._open_rows[env_index].append(row)
+            if done[env_index]:
+                self._close_episode(env_index, infos[env_index])
+
+    def _close_episode(self, env_index: int, info: dict[str, Any]) -> None:
+        episode = FinishedEpisode(env_index, np.asarray(self._open_rows[env_index], dtype=np.int64),
+                                  bool(info.get("is_success", False)))
+        self._open_rows[env_index] = []
+        if self.info_key is None:
+            self._finished.append(episode)
+            return
+        if self.info_key not in info:
+            raise KeyError(
+                f"an episode ended without info[{self.info_key!r}]: wrap the env in KOIRewardWrapper "
+                "(or create the buffer with info_key=None and write rewards from the learner)"
+            )
+        self.write_episode_rewards(episode, np.asarray(info[self.info_key]["rewards"]))
+
+    def pop_finished_episodes(self) -> list[FinishedEpisode]:
+        """Episodes that ended since the last call and wait for rewards (``info_key=None`` only)."""
+        finished, self._finished = self._finished, []
+        return finished
+
+    def write_episode_rewards(self, episode: FinishedEpisode, rewards: np.ndarray) -> None:
+        """Write an episode's ``(T,)`` rewards and make its transitions sampleable.
+
+        If the wrapper's episode began before this buffer saw it (a resumed run),
+        ``rewards`` is longer than the episode's rows: its last ``T`` entries are used.
+        """
+        rewards = np.asarray(rewards, dtype=np.float32).reshape(-1)
+        steps = len(episode.rows)
+        if len(rewards) < steps:
+            raise ValueError(f"got {len(rewards)} rewards for an episode of {steps} stored steps")
+        rewards = rewards[len(rewards) - steps:]
+        if self.success_bonus and episode.is_success:
+            rewards = rewards + np.float32(self.success_bonus)
+        self.rewards[episode.rows, episode.env_index] = rewards
+        self.ready[episode.rows, episode.env_index] = True
+
+    def discard_open_episodes(self) -> None:
+        """Forget episodes in progress (their envs were reset); their slots stay unsampleable."""
+        self._open_rows = [[] for _ in range(self.n_envs)]
+
+    def reset(self) -> None:
+        super().reset()
+        self.ready = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        self.discard_open_episodes()
+        self._finished = []
+
+    def _sample_slots(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        upper = self.buffer_size if self.full else self.pos
+        candidates = np.flatnonzero(self.ready[:upper].reshape(-1))
+        if candidates.size == 0:
+            raise RuntimeError("no finished episode in the replay buffer yet: nothing can be sampled")
+        # SB3 buffers draw from NumPy's global generator, which `model.set_random_seed` seeds.
+        chosen = candidates[np.random.randint(0, candidates.size, size=batch_size)]  # noqa: NPY002
+        rows, env_indices = np.divmod(chosen, self.n_envs)
+        return rows, env_indices
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """Sample ``batch_size`` ready transitions (with replacement) with n-step returns."""
+        rows, env_indices = self._sample_slots(batch_size)
+        return self._get_samples(rows, env=env, env_indices=env_indices)
+
+    def _get_samples(
+        self, batch_inds: np.ndarray, env: VecNormalize | None = None, env_indices: np.ndarray | None = None
+    ) -> ReplayBufferSamples:
+        if env_indices is None:
+            env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))  # noqa: NPY002
+        offsets = np.arange(self.n_steps)
+        indices = (batch_inds[:, None] + offsets) % self.buffer_size  # (batch, n)
+        columns = env_indices[:, None]
+        ends = np.logical_or(self.dones[indices, columns], self.timeouts[indices, columns])
+        # The look-ahead stops at the episode's last step (always inside a finished episode).
+        last = np.where(ends.any(axis=1), ends.argmax(axis=1), self.n_steps - 1)
+        mask = offsets[None, :] <= last[:, None]
+        rewards = self._normalize_reward(self.rewards[indices, columns], env)
+        # np.where, not a multiplication by the mask: rows past the episode's end may belong to a
+        # pending episode, whose placeholder rewards (possibly NaN) must not leak into the sum.
+        returns = np.where(mask, rewards * (self.gamma**offsets)[None, :], 0.0).sum(axis=1, keepdims=True)
+        discounts = (self.gamma ** (last + 1)).astype(np.float32)[:, None]
+        last_rows = (batch_inds + last) % self.buffer_size
+        dones = self.dones[last_rows, env_indices] * (1.0 - self.timeouts[last_rows, env_indices])
+        observations = self._normalize_obs(self.observations[batch_inds, env_indices], env)
+        next_observations = self._normalize_obs(self.next_observations[last_rows, env_indices], env)
+        assert isinstance(observations, np.ndarray) and isinstance(next_observations, np.ndarray)
+        return ReplayBufferSamples(
+            observations=self.to_torch(observations),
+            actions=self.to_torch(self.actions[batch_inds, env_indices]),
+            next_observations=self.to_torch(next_observations),
+            dones=self.to_torch(dones[:, None].astype(np.float32)),
+            rewards=self.to_torch(returns.astype(np.float32)),
+            discounts=self.to_torch(discounts),
+        )

@@ -1,0 +1,173 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from envs import ContinuousCartPole
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from koi_sb3 import KOIDDPG, KOIRewardWrapper
+from koi_sb3.buffers import EpisodeRewardReplayBuffer
+
+SMALL = {"learning_starts": 50, "batch_size": 32, "buffer_size": 2000, "seed": 0}
+
+
+def wrapped_cartpole(demo, max_steps=40, **kwargs):
+    return KOIRewardWrapper(ContinuousCartPole(max_steps=max_steps), [demo], **kwargs)
+
+
+def test_bc_pretraining_fits_the_demo(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
+    before = model.demo_mse()
+    losses = model.pretrain_bc(steps=1500, batch_size=64, learning_rate=1e-3)
+    assert len(losses) == 1500
+    assert model.demo_mse() < 2e-3 < before
+    for target, actor in zip(model.actor_target.parameters(), model.actor.parameters(), strict=True):
+        assert th.equal(target, actor)
+    for frozen, actor in zip(model.bc_actor.parameters(), model.actor.parameters(), strict=True):
+        assert th.equal(frozen, actor) and not frozen.requires_grad
+
+
+def test_pretrain_without_demos_is_an_error(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), **SMALL)
+    with pytest.raises(ValueError, match="needs demonstrations"):
+        model.pretrain_bc(steps=1)
+
+
+def test_qfilter_lambda_matches_hand_computed_value(cartpole_demo):
+    # Linear actor and critic so that pi(s) = tanh(s0), pi_bc(s) = tanh(-s0) and Q(s, a) = a:
+    # Q(s, pi_bc(s)) > Q(s, pi(s)) exactly where s0 < 0.
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo],
+                    policy_kwargs={"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, **SMALL)
+    with th.no_grad():
+        for actor, sign in ((model.actor, 1.0), (model.bc_actor, -1.0)):
+            linear = actor.mu[0]
+            linear.weight.zero_()
+            linear.weight[0, 0] = sign
+            linear.bias.zero_()
+        q_linear = model.critic.q_networks[0][0]
+        q_linear.weight.zero_()
+        q_linear.weight[0, 4] = 1.0
+        q_linear.bias.zero_()
+    observations = th.zeros((5, 4))
+    observations[:, 0] = th.tensor([-1.0, -2.0, 3.0, 0.5, -0.1])
+    q_policy = model.critic.q1_forward(observations, model.actor(observations))
+    assert model.bc_weight(observations, q_policy).item() == pytest.approx(3 / 5)
+
+
+def test_other_lambda_modes(cartpole_demo):
+    env = wrapped_cartpole(cartpole_demo)
+    observations = th.zeros((4, 4))
+    q = th.zeros((4, 1))
+    assert KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], bc_weight_mode="constant",
+                   **SMALL).bc_weight(observations, q).item() == pytest.approx(0.9)
+    assert KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], bc_weight_mode="off",
+                   **SMALL).bc_weight(observations, q).item() == 0.0
+    linear = KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], bc_weight_mode="linear",
+                     bc_linear_schedule=(1.0, 0.1, 100), **SMALL)
+    linear.num_timesteps = 50
+    assert linear.bc_weight(observations, q).item() == pytest.approx(0.55)
+    with pytest.raises(ValueError, match="unknown bc_weight_mode"):
+        KOIDDPG("MlpPolicy", env, bc_weight_mode="always", **SMALL)  # type: ignore[arg-type]
+
+
+class NaNReward(gym.Wrapper):
+    """Per-step reward NaN: any transition sampled before its OT reward is written would carry it."""
+
+    def step(self, action):
+        observation, _, terminated, truncated, info = self.env.step(action)
+        return observation, float("nan"), terminated, truncated, info
+
+
+class RecordingBuffer(EpisodeRewardReplayBuffer):
+    sampled_rewards: list
+
+    def sample(self, batch_size, env=None):
+        batch = super().sample(batch_size, env)
+        self.__dict__.setdefault("sampled_rewards", []).append(batch.rewards.numpy().copy())
+        return batch
+
+
+def test_no_gradient_step_sees_an_unwritten_reward(cartpole_demo):
+    def make(max_steps):
+        return lambda: KOIRewardWrapper(NaNReward(ContinuousCartPole(max_steps=max_steps)), [cartpole_demo],
+                                        step_reward="env")
+
+    vec_env = DummyVecEnv([make(17), make(40)])  # episodes end at different steps in the two envs
+    model = KOIDDPG("MlpPolicy", vec_env, demos=[cartpole_demo], learning_starts=0, batch_size=64,
+                    buffer_size=150, train_freq=1, seed=0)  # a small buffer: it wraps many times
+    model.replay_buffer = RecordingBuffer(150, vec_env.observation_space, vec_env.action_space,
+                                          model.device, n_envs=2, n_steps=3, gamma=model.gamma)
+    model.learn(1200)
+    sampled = np.concatenate(model.replay_buffer.sampled_rewards)
+    assert len(model.replay_buffer.sampled_rewards) > 400
+    assert np.isfinite(sampled).all()
+    assert np.isnan(model.replay_buffer.rewards[~model.replay_buffer.ready[:150]]).any()  # pending rows exist
+
+
+@pytest.mark.parametrize("mode", ["qfilter", "constant", "linear", "off"])
+def test_short_learn_with_each_lambda_mode(cartpole_demo, mode):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_weight_mode=mode, **SMALL)
+    model.set_logger(configure(None, []))
+    model.pretrain_bc(steps=50)
+    model.learn(300)
+    assert model.num_timesteps == 300
+    values = model.logger.name_to_value
+    assert "train/critic_loss" in values and np.isfinite(values["train/actor_loss"])
+    if mode != "off":
+        assert "train/lambda" in values
+
+
+def test_policy_acts_from_the_first_step_without_random_warmup(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], exploration_std=0.0,
+                    learning_starts=1000, batch_size=32, buffer_size=500, seed=0)
+    model.pretrain_bc(steps=200, learning_rate=1e-3)
+    model.learn(60)
+    buffer = model.replay_buffer
+    observations = buffer.observations[:60, 0]
+    predicted, _ = model.predict(observations, deterministic=True)
+    np.testing.assert_allclose(buffer.actions[:60, 0], model.policy.scale_action(predicted), atol=1e-5)
+
+
+def test_save_load_round_trip(cartpole_demo, tmp_path):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
+    model.pretrain_bc(steps=100)
+    model.learn(200)
+    path = tmp_path / "model.zip"
+    model.save(path)
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        assert "pytorch_variables.pth" in archive.namelist()
+        assert "demo_observations" not in archive.read("data").decode()
+    loaded = KOIDDPG.load(path, env=wrapped_cartpole(cartpole_demo))
+    observations = cartpole_demo.observations[:10].astype(np.float32)
+    np.testing.assert_allclose(loaded.predict(observations, deterministic=True)[0],
+                               model.predict(observations, deterministic=True)[0], atol=1e-6)
+    assert th.equal(loaded.demo_observations, model.demo_observations)
+    assert th.equal(loaded.demo_actions, model.demo_actions)
+    for a, b in zip(loaded.bc_actor.parameters(), model.bc_actor.parameters(), strict=True):
+        assert th.equal(a, b)
+    assert loaded.bc_weight_mode == model.bc_weight_mode
+    loaded.learn(100, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 300
+
+
+def test_real_metaworld_short_run(tmp_path):
+    from koi_sb3.features import Standardizer
+    from koi_sb3.keystates import InfoFlagSemantic, compute_key_states
+    from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
+
+    demo = record_expert_demo("drawer-open-v3", seed=0, max_steps=100, render=False)
+    assert demo is not None
+    keys = compute_key_states(demo, InfoFlagSemantic(), motion="state")
+    env = KOIRewardWrapper(make_metaworld_env("drawer-open-v3", seed=0, max_steps=100), [demo], [keys.weights],
+                           featurizer=Standardizer.fit([demo.observations]))
+    model = KOIDDPG("MlpPolicy", env, demos=[demo], learning_starts=200, seed=0)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.pretrain_bc(steps=200)
+    model.learn(1000, log_interval=1)
+    assert model.num_timesteps == 1000 and model.replay_buffer.num_ready == 1000
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    for metric in ("rollout/success_rate", "rollout/ot_reward_mean", "train/lambda", "train/bc_loss", "bc/loss"):
+        assert metric in header

@@ -1,0 +1,126 @@
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from koi_sb3.buffers import EpisodeRewardReplayBuffer
+
+BOX = spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32)
+ACTION = spaces.Box(-1, 1, (1,), dtype=np.float32)
+GAMMA = 0.9
+
+
+class EpisodeFeeder:
+    """Feeds episodes of given lengths into a buffer, one env per column, keeping ground truth.
+
+    Observation = (transition id, env); next observation = (id + 0.5, env). Rewards written at the
+    end of an episode are -(id + 1) / 100, so every transition's true reward is known.
+    """
+
+    def __init__(self, buffer, lengths, truncate_every=2):
+        self.buffer, self.lengths, self.truncate_every = buffer, lengths, truncate_every
+        self.next_id = 0
+        self.open = [[] for _ in lengths]
+        self.episode_count = [0 for _ in lengths]
+        self.truth = {}  # id -> (episode ids, position, terminated)
+
+    def step(self):
+        n = len(self.lengths)
+        ids = np.arange(self.next_id, self.next_id + n)
+        self.next_id += n
+        obs = np.stack([ids, np.arange(n)], 1).astype(np.float32)
+        dones, infos = np.zeros(n, bool), [{} for _ in range(n)]
+        for k in range(n):
+            self.open[k].append(int(ids[k]))
+            if len(self.open[k]) == self.lengths[k][self.episode_count[k] % len(self.lengths[k])]:
+                dones[k] = True
+                truncated = self.episode_count[k] % self.truncate_every == 1
+                episode = list(self.open[k])
+                for position, i in enumerate(episode):
+                    self.truth[i] = (episode, position, not truncated)
+                infos[k] = {"koi": {"rewards": np.array([-(i + 1) / 100 for i in episode])},
+                            "TimeLimit.truncated": truncated}
+                self.open[k] = []
+                self.episode_count[k] += 1
+        self.buffer.add(obs, obs + np.array([0.5, 0], np.float32), np.zeros((n, 1)), np.full(n, np.nan), dones, infos)
+
+    def expected(self, transition_id, n_steps):
+        episode, position, terminated = self.truth[transition_id]
+        steps = min(n_steps, len(episode) - position)
+        ids = episode[position: position + steps]
+        ret = sum(GAMMA**i * -(ids[i] + 1) / 100 for i in range(steps))
+        done = float(terminated and position + steps == len(episode))
+        return ret, GAMMA**steps, done, ids[-1] + 0.5
+
+
+@pytest.mark.parametrize("n_steps", [1, 3])
+def test_samples_only_finished_episodes_with_correct_n_step_returns(n_steps):
+    buffer = EpisodeRewardReplayBuffer(23, BOX, ACTION, n_envs=2, n_steps=n_steps, gamma=GAMMA)
+    feeder = EpisodeFeeder(buffer, lengths=[[4, 7, 2], [9, 3]])
+    checked = 0
+    for _ in range(120):  # several wrap-arounds of the 23-row buffer
+        feeder.step()
+        if buffer.num_ready == 0:
+            continue
+        batch = buffer.sample(64)
+        ids = batch.observations[:, 0].numpy().astype(int)
+        for row, i in enumerate(ids):
+            assert i in feeder.truth, "sampled a transition whose episode has not finished"
+            ret, discount, done, next_id = feeder.expected(i, n_steps)
+            assert np.isclose(batch.rewards[row, 0].item(), ret, atol=1e-6)
+            assert np.isclose(batch.discounts[row, 0].item(), discount, atol=1e-6)
+            assert batch.dones[row, 0].item() == done
+            assert batch.next_observations[row, 0].item() == next_id
+            checked += 1
+    assert checked > 1000
+    assert not np.isnan(buffer.rewards[buffer.ready]).any()
+
+
+def test_pending_slots_are_never_ready():
+    buffer = EpisodeRewardReplayBuffer(50, BOX, ACTION, n_envs=2, n_steps=3, gamma=GAMMA)
+    feeder = EpisodeFeeder(buffer, lengths=[[5], [12]])
+    for _ in range(11):
+        feeder.step()
+    # env 0 finished two episodes (10 steps); env 1's first episode (11 of 12 steps) is still open
+    assert buffer.ready[:10, 0].all() and not buffer.ready[:, 1].any()
+    with pytest.raises(RuntimeError, match="no finished episode"):
+        EpisodeRewardReplayBuffer(5, BOX, ACTION).sample(1)
+
+
+def test_episode_longer_than_buffer_is_an_error():
+    buffer = EpisodeRewardReplayBuffer(4, BOX, ACTION, n_steps=1)
+    feeder = EpisodeFeeder(buffer, lengths=[[10]])
+    with pytest.raises(ValueError, match="longer than the buffer"):
+        for _ in range(10):
+            feeder.step()
+
+
+def test_missing_info_key_is_named():
+    buffer = EpisodeRewardReplayBuffer(4, BOX, ACTION, n_steps=1)
+    with pytest.raises(KeyError, match="KOIRewardWrapper"):
+        buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)), np.zeros(1), np.array([True]), [{}])
+
+
+def test_learner_side_rewards_and_success_bonus():
+    buffer = EpisodeRewardReplayBuffer(10, BOX, ACTION, n_steps=1, info_key=None, success_bonus=5.0)
+    for t in range(3):
+        done = np.array([t == 2])
+        buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)), np.zeros(1), done,
+                   [{"is_success": True} if t == 2 else {}])
+    assert buffer.num_ready == 0
+    (episode,) = buffer.pop_finished_episodes()
+    assert episode.rows.tolist() == [0, 1, 2] and episode.is_success
+    buffer.write_episode_rewards(episode, np.array([-1.0, -2.0, -3.0]))
+    assert buffer.rewards[:3, 0].tolist() == [4.0, 3.0, 2.0] and buffer.num_ready == 3
+    with pytest.raises(ValueError, match="2 rewards for an episode of 3"):
+        buffer.write_episode_rewards(episode, np.array([-1.0, -2.0]))
+
+
+def test_discarded_open_episode_stays_unsampleable():
+    buffer = EpisodeRewardReplayBuffer(20, BOX, ACTION, n_steps=1)
+    for _ in range(3):
+        buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)), np.zeros(1), np.array([False]), [{}])
+    buffer.discard_open_episodes()
+    buffer.add(np.ones((1, 2)), np.ones((1, 2)), np.zeros((1, 1)), np.zeros(1), np.array([True]),
+               [{"koi": {"rewards": np.array([-7.0])}}])
+    assert buffer.ready[:, 0].tolist()[:4] == [False, False, False, True]
+    assert buffer.rewards[3, 0] == -7.0
