@@ -1,0 +1,306 @@
+"""`koi-sb3`: collect demos, compute key states, train, evaluate and plot, on Meta-World.
+
+Each command parses options, builds a config and calls the library (koi_sb3.pipeline).
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import inspect
+import itertools
+import json
+from collections.abc import Callable
+from dataclasses import fields, replace
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from koi_sb3 import config as config_module
+from koi_sb3.config import METHODS, SEMANTIC_SOURCES, TrainConfig
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="KOI (key-state guided online imitation) on Meta-World with Stable-Baselines3.")
+console = Console()
+errors = Console(stderr=True, soft_wrap=True)  # one unbroken line per error
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def field_help() -> dict[str, str]:
+    """The docstring under each TrainConfig field (the CLI's help text)."""
+    tree = ast.parse(inspect.getsource(config_module))
+    docs: dict[str, str] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef) and node.name == "TrainConfig":
+            body = node.body
+            for statement, following in itertools.pairwise(body):
+                if (isinstance(statement, ast.AnnAssign) and isinstance(statement.target, ast.Name)
+                        and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)):
+                    docs[statement.target.id] = str(following.value.value)
+    return docs
+
+
+HELP = field_help()
+
+
+def friendly_errors(command: F) -> F:
+    """Turn library errors on bad input into one clear line and a non-zero exit."""
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except (ValueError, KeyError, FileNotFoundError, FileExistsError) as error:
+            errors.print(f"[red]error:[/red] {error}")
+            raise typer.Exit(2) from error
+        except (RuntimeError, OSError) as error:
+            errors.print(f"[red]error:[/red] {error}")
+            raise typer.Exit(1) from error
+    return wrapper  # type: ignore[return-value]
+
+
+def parse_ints(text: str | None, name: str) -> tuple[int, ...]:
+    if not text:
+        return ()
+    try:
+        return tuple(int(part) for part in text.split(","))
+    except ValueError as error:
+        raise ValueError(f"{name} must be comma-separated integers such as 20,57; got {text!r}") from error
+
+
+def parse_names(text: str | None) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(",") if part.strip()) if text else ()
+
+
+def parse_setting(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` for any TrainConfig field; VALUE is JSON when it parses, else a string."""
+    key, sep, raw = text.partition("=")
+    known = {f.name for f in fields(TrainConfig)}
+    if not sep or key not in known:
+        raise ValueError(f"--set takes KEY=VALUE with KEY one of: {', '.join(sorted(known))}; got {text!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key, tuple(value) if isinstance(value, list) else value
+
+
+@app.command()
+@friendly_errors
+def collect(
+    task: Annotated[str, typer.Option(help="Meta-World task, e.g. drawer-open-v3.")] = "drawer-open-v3",
+    episodes: Annotated[int, typer.Option(help="Successful demos to record (demo k on task variation k).")] = 1,
+    out: Annotated[Path, typer.Option(help="Folder for demos.npz.")] = Path("demos"),
+    task_seed: Annotated[int, typer.Option(help=HELP["task_seed"])] = 0,
+    max_steps: Annotated[int, typer.Option(help="Step limit of an expert episode.")] = 150,
+    success_margin: Annotated[int, typer.Option(help="Steps kept after the first success.")] = 10,
+) -> None:
+    """Record scripted-expert demos (with frames) into OUT/demos.npz."""
+    from koi_sb3.pipeline import collect_demos
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise OSError(f"cannot create the output folder {out}: {error.strerror}") from error
+    path = out / "demos.npz"
+    demos = collect_demos(task, episodes, path, task_seed=task_seed, max_steps=max_steps,
+                          success_margin=success_margin)
+    console.print(f"wrote {len(demos)} demo(s) of {task} ({', '.join(str(d.num_steps) for d in demos)} steps) "
+                  f"to [bold]{path}[/bold]")
+
+
+@app.command()
+@friendly_errors
+def keystates(
+    demo: Annotated[Path, typer.Argument(help="Demo file (.npz) from `koi-sb3 collect`.")],
+    semantic: Annotated[str, typer.Option(help="Semantic source: " + " | ".join(SEMANTIC_SOURCES))] = "info",
+    motion: Annotated[str, typer.Option(help="Motion source: flow | uniform | state | none.")] = "flow",
+    task: Annotated[str, typer.Option(help="Task name (picks the default info flags).")] = "drawer-open-v3",
+    indices: Annotated[str | None, typer.Option(help="0-based key states for --semantic manual, e.g. 40,96.")] = None,
+    flags: Annotated[str | None, typer.Option(help="Info flags for --semantic info, e.g. near_object,success.")]
+    = None,
+    every: Annotated[int, typer.Option(help="Spacing for --semantic uniform.")] = 10,
+    marginal: Annotated[str, typer.Option(help=HELP["marginal"])] = "public-code",
+) -> None:
+    """Compute key states and the KOI marginal; save JSON, a contact sheet and a marginal plot beside DEMO."""
+    from koi_sb3.demos import load_demos
+    from koi_sb3.keystates import compute_key_states, key_states_path, save_key_states
+    from koi_sb3.pipeline import make_semantic_source
+    from koi_sb3.plots import plot_key_states
+
+    demos = load_demos(demo)
+    source = make_semantic_source(semantic, task, indices=parse_ints(indices, "--indices"),
+                                  flags=parse_names(flags), every=every)
+    keys = [compute_key_states(d, source, motion, marginal) for d in demos]  # type: ignore[arg-type]
+    json_path = key_states_path(demo)
+    save_key_states(json_path, keys)
+    stem = demo.with_name(demo.stem)
+    table = Table("demo", "states", "semantic", "motion")
+    for k, (d, key) in enumerate(zip(demos, keys, strict=True)):
+        suffix = "" if len(demos) == 1 else f".{k}"
+        plot_key_states(d, key, f"{stem}.keystates{suffix}.png", f"{stem}.marginal{suffix}.png")
+        table.add_row(str(k), str(d.num_states), str(list(key.semantic)), str(list(key.motion)))
+    console.print(table)
+    console.print(f"saved [bold]{json_path}[/bold], contact sheet {stem}.keystates.png, "
+                  f"marginal {stem}.marginal.png")
+
+
+@app.command()
+@friendly_errors
+def train(
+    task: Annotated[str, typer.Option(help=HELP["task"])] = "drawer-open-v3",
+    method: Annotated[str, typer.Option(help=" | ".join(METHODS))] = "koi",
+    steps: Annotated[int, typer.Option(help=HELP["steps"])] = 20_000,
+    seed: Annotated[int, typer.Option(help=HELP["seed"])] = 0,
+    out: Annotated[Path | None, typer.Option(help="Run directory (default runs/TASK/METHOD/seedS).")] = None,
+    demos: Annotated[Path | None, typer.Option(help=HELP["demos"])] = None,
+    semantic: Annotated[str, typer.Option(help=HELP["semantic"])] = "info",
+    indices: Annotated[str | None, typer.Option(help=HELP["semantic_indices"])] = None,
+    flags: Annotated[str | None, typer.Option(help=HELP["semantic_flags"])] = None,
+    motion: Annotated[str | None, typer.Option(help=HELP["motion"])] = None,
+    marginal: Annotated[str, typer.Option(help=HELP["marginal"])] = "public-code",
+    bc_steps: Annotated[int, typer.Option(help=HELP["bc_steps"])] = 2000,
+    bc_weight_mode: Annotated[str, typer.Option(help=HELP["bc_weight_mode"])] = "qfilter",
+    eval_every: Annotated[int, typer.Option(help=HELP["eval_every"])] = 2000,
+    eval_episodes: Annotated[int, typer.Option(help=HELP["eval_episodes"])] = 5,
+    paper_network: Annotated[bool, typer.Option(help="Use the paper's 1024-unit layers (about 5x slower).")]
+    = False,
+    setting: Annotated[list[str] | None, typer.Option("--set", help="KEY=VALUE for any other config field "
+                                                      "(see `--dry-run` for all of them).")] = None,
+    dry_run: Annotated[bool, typer.Option(help="Print the resolved config as JSON and exit.")] = False,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
+) -> None:
+    """Collect (or load) demos, compute key states, BC-pretrain, fine-tune with KOIDDPG, evaluate, plot."""
+    from koi_sb3_cli.progress import TrainingProgress
+
+    from koi_sb3.pipeline import load_run_config, resolved_config_json
+    from koi_sb3.pipeline import train as run_training
+
+    config = TrainConfig(
+        task=task, method=method, steps=steps, seed=seed, demos=str(demos) if demos else None, semantic=semantic,
+        semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags), motion=motion,
+        marginal=marginal, bc_steps=bc_steps, bc_weight_mode=bc_weight_mode, eval_every=eval_every,
+        eval_episodes=eval_episodes, net_arch=(1024, 1024) if paper_network else (256, 256),
+    )
+    overrides = dict(parse_setting(s) for s in setting or [])
+    if overrides:
+        config = replace(config, **overrides)
+    run_dir = out or Path("runs") / config.task / config.method / f"seed{config.seed}"
+    if resume:
+        config = load_run_config(run_dir)
+    if dry_run:
+        console.print_json(resolved_config_json(config))
+        return
+    from koi_sb3.metaworld_env import check_task
+
+    check_task(config.task)
+    display = TrainingProgress(console)
+    try:
+        result = run_training(config, run_dir, resume=resume, progress=display)
+    finally:
+        display.stop()
+    if result.interrupted:
+        console.print(f"[yellow]interrupted[/yellow]: checkpoint saved in {run_dir / 'checkpoints'}; continue with\n"
+                      f"  koi-sb3 train --out {run_dir} --resume")
+        raise typer.Exit(130)
+    final = result.final_evaluation
+    console.print(f"final success rate: [bold]{final.success_rate:.0%}[/bold]" if final else "no evaluation")
+    console.print(f"results in [bold]{run_dir}[/bold]: config.json, evaluations.csv, logs/, "
+                  f"final_model.zip, learning_curve.png")
+
+
+@app.command()
+@friendly_errors
+def evaluate(
+    model: Annotated[Path, typer.Argument(help="A model .zip (final_model.zip or a checkpoint) in a run directory.")],
+    episodes: Annotated[int, typer.Option(help="Evaluation episodes.")] = 50,
+    task: Annotated[str | None, typer.Option(help="Task (default: the run's config.json).")] = None,
+    save_rollout: Annotated[Path | None, typer.Option(help="Also save the first episode as a demo-format .npz "
+                                                      "(for `koi-sb3 reward`).")] = None,
+) -> None:
+    """Success rate and return of a trained model, as a table."""
+    import numpy as np
+
+    from koi_sb3.algorithm import KOIDDPG
+    from koi_sb3.config import TrainConfig
+    from koi_sb3.demos import Demonstration, save_demos
+    from koi_sb3.metaworld_env import make_metaworld_env
+    from koi_sb3.pipeline import evaluate_success, load_run_config
+
+    if not model.is_file():
+        raise FileNotFoundError(f"model file {model} does not exist")
+    run_dir = model.parent.parent if model.parent.name == "checkpoints" else model.parent
+    config = load_run_config(run_dir) if (run_dir / "config.json").is_file() else TrainConfig()
+    config = replace(config, task=task) if task else config
+    env = make_metaworld_env(config.task, config.task_seed, max_steps=config.max_episode_steps,
+                             task_variation=config.task_variation)
+    agent = KOIDDPG.load(model, env=None)
+    result = evaluate_success(agent, env, episodes)
+    table = Table("task", "episodes", "success rate", "mean return")
+    table.add_row(config.task, str(episodes), f"{result.success_rate:.0%}", f"{result.mean_return:.1f}")
+    console.print(table)
+    if save_rollout is not None:
+        observation, _ = env.reset()
+        observations, actions, done = [observation], [], False
+        while not done:
+            action, _ = agent.predict(observation, deterministic=True)
+            observation, _, terminated, truncated, _ = env.step(action)
+            observations.append(observation)
+            actions.append(action)
+            done = terminated or truncated
+        save_demos(save_rollout, [Demonstration(np.asarray(observations, dtype=np.float64),
+                                                np.asarray(actions, dtype=np.float64))])
+        console.print(f"saved a rollout to {save_rollout}")
+
+
+@app.command()
+@friendly_errors
+def plot(
+    run_dirs: Annotated[list[Path], typer.Argument(help="Run directories (any tasks, methods, seeds).")],
+    out: Annotated[Path, typer.Option(help="PNG to write; the data goes beside it as .csv.")]
+    = Path("learning_curves.png"),
+) -> None:
+    """Learning curves: success rate against env steps, mean +- 1 std over seeds, one line per method."""
+    from koi_sb3.plots import plot_learning_curves
+
+    rows = plot_learning_curves(run_dirs, out, out.with_suffix(".csv"))
+    table = Table("task", "method", "seeds", "last step", "final success (mean +- std)")
+    for key in sorted({(r["task"], r["method"]) for r in rows}):
+        last = [r for r in rows if (r["task"], r["method"]) == key][-1]
+        table.add_row(key[0], key[1], str(last["seeds"]), str(last["step"]), f"{last['mean']:.2f} +- {last['std']:.2f}")
+    console.print(table)
+    console.print(f"wrote [bold]{out}[/bold] and {out.with_suffix('.csv')}")
+
+
+@app.command()
+@friendly_errors
+def reward(
+    demo: Annotated[Path, typer.Argument(help="Demo file (.npz).")],
+    rollout: Annotated[Path, typer.Argument(help="A rollout in demo format (`koi-sb3 evaluate --save-rollout`).")],
+    keystates_file: Annotated[Path | None, typer.Option("--keystates", help="Key-state JSON (default: beside DEMO).")]
+    = None,
+    out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("ot_rewards.png"),
+    raw_features: Annotated[bool, typer.Option(help="Compare raw observations instead of standardized ones.")]
+    = False,
+) -> None:
+    """The OT plan as a heatmap and the per-step rewards of ROLLOUT, KOI beside ROT."""
+    from koi_sb3.demos import load_demos
+    from koi_sb3.features import Standardizer
+    from koi_sb3.keystates import key_states_path, load_key_states
+    from koi_sb3.plots import plot_reward_comparison
+
+    demos, rollouts = load_demos(demo), load_demos(rollout)
+    keys = load_key_states(keystates_file or key_states_path(demo), demos)
+    featurizer = None if raw_features else Standardizer.fit([d.observations for d in demos])
+    results = plot_reward_comparison(demos[0], rollouts[0], keys[0].weights, out, featurizer)
+    table = Table("marginal", "summed reward", "total cost")
+    for name, result in results.items():
+        table.add_row(name, f"{result.rewards.sum():.4f}", f"{result.total_cost:.4f}")
+    console.print(table)
+    console.print(f"wrote [bold]{out}[/bold]")
+
+
+if __name__ == "__main__":
+    app()

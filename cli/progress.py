@@ -1,0 +1,39 @@
+"""A rich progress display for `koi-sb3 train`: steps, latest success rate, ETA."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+
+class TrainingProgress:
+    """Implements the ``progress`` protocol of :func:`koi_sb3.pipeline.train`."""
+
+    def __init__(self, console: Console) -> None:
+        self.console = console
+        self.progress = Progress(
+            TextColumn("[bold]fine-tuning"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
+            TextColumn("success {task.fields[success]}"), TimeElapsedColumn(), TextColumn("ETA"),
+            TimeRemainingColumn(), console=console,
+        )
+        self.task_id: Any = None
+        self.latest = "-"
+
+    def start(self, total: int, done: int) -> None:
+        self.progress.start()
+        self.task_id = self.progress.add_task("train", total=total, completed=done, success=self.latest)
+
+    def advance(self, step: int) -> None:
+        self.progress.update(self.task_id, completed=step)
+
+    def evaluated(self, step: int, result: Any) -> None:
+        self.latest = f"{result.success_rate:.0%}"
+        if self.task_id is not None:
+            self.progress.update(self.task_id, success=self.latest)
+        self.console.log(f"step {step}: success rate {result.success_rate:.0%}, return {result.mean_return:.1f}")
+
+    def stop(self) -> None:
+        if self.task_id is not None:
+            self.progress.stop()

@@ -1,0 +1,165 @@
+"""Run configuration: frozen dataclasses, one docstring per field; the CLI only fills them in.
+
+Example:
+    >>> config = TrainConfig(task="drawer-open-v3", method="rot", steps=5000)
+    >>> config.key_state_recipe()
+    (None, 'none')
+    >>> TrainConfig(task="drawer-open-v3").key_state_recipe()
+    ('info', 'flow')
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+__all__ = ["METHODS", "SEMANTIC_SOURCES", "TASK_FLAGS", "TrainConfig", "config_from_json"]
+
+SEMANTIC_SOURCES: tuple[str, ...] = ("info", "manual", "uniform", "uvd")
+
+# Method -> (semantic source, motion source). "task" means the configured semantic source.
+METHODS: dict[str, tuple[str | None, str]] = {
+    "koi": ("task", "flow"),
+    "rot": (None, "none"),
+    "bc": (None, "none"),
+    "koi-no-mcm": ("task", "none"),
+    "koi-no-sdm": ("uniform", "flow"),
+    "koi-no-both": ("uniform", "none"),
+}
+
+# Simulator signals that mark subgoals of the paper's tasks for the offline "info" source.
+# (`grasp_success` is already true at the first step of most tasks, so it only marks bin-picking.)
+TASK_FLAGS: dict[str, tuple[str, ...]] = {
+    "bin-picking-v3": ("near_object", "grasp_success", "success"),
+    "button-press-topdown-v3": ("near_object", "success"),
+    "door-open-v3": ("success",),
+    "door-unlock-v3": ("near_object", "success"),
+    "drawer-close-v3": ("success",),
+    "drawer-open-v3": ("near_object", "success"),
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything `koi-sb3 train` needs; saved as config.json in the run directory."""
+
+    task: str = "drawer-open-v3"
+    """Meta-World v3 task name."""
+    method: str = "koi"
+    """koi | rot (uniform marginal) | bc (no fine-tuning) | koi-no-mcm | koi-no-sdm | koi-no-both."""
+    steps: int = 20_000
+    """Online env steps of fine-tuning."""
+    seed: int = 0
+    """Seed of the networks, exploration noise and replay sampling."""
+    task_seed: int = 0
+    """Seed of the Meta-World task variations (object and goal positions)."""
+    task_variation: int | None = 0
+    """Variation to train and evaluate on (the demo's); None samples one at every reset."""
+    max_episode_steps: int = 150
+    """Agent steps per episode (the public KOI code's 150)."""
+    demos: str | None = None
+    """Demo file (.npz); collected from the scripted expert into the run directory when None."""
+    num_demos: int = 1
+    """Demonstrations to collect when `demos` is None (the paper: 1)."""
+    semantic: str = "info"
+    """Semantic key-state source for koi / koi-no-mcm: info | manual | uniform | uvd."""
+    semantic_indices: tuple[int, ...] = ()
+    """0-based key states for semantic=manual (the last one is the goal)."""
+    semantic_flags: tuple[str, ...] = ()
+    """Info flags for semantic=info; the task's preset (TASK_FLAGS) when empty."""
+    semantic_every: int = 10
+    """Spacing of uniform key states (the ablations' 10)."""
+    motion: str | None = None
+    """Override of the method's motion source: flow | uniform | state | none."""
+    marginal: str = "public-code"
+    """Marginal preset: public-code (variances, uniform floor) or paper (std devs, no floor)."""
+    features: str = "standardized"
+    """OT features: standardized (z-scored on the demos) or raw observations."""
+    feature_min_std: float = 0.05
+    """Floor of the standardiser's per-dimension std (observation units)."""
+    reward_target: float = 10.0
+    """The first episode's rewards are scaled to sum to -reward_target."""
+    bc_steps: int = 2000
+    """Behaviour-cloning gradient steps before fine-tuning."""
+    bc_batch_size: int = 256
+    """Batch size of BC pretraining."""
+    bc_learning_rate: float = 1e-4
+    """Learning rate of BC pretraining."""
+    bc_weight_mode: str = "qfilter"
+    """lam of the BC regulariser: qfilter | constant | linear | off."""
+    bc_alpha: float = 0.03
+    """Weight alpha of the BC regulariser."""
+    net_arch: tuple[int, ...] = (256, 256)
+    """Hidden layers of actor and critics (the paper: 1024, 1024)."""
+    n_critics: int = 2
+    """Q heads; the target takes their min (the public code: 2)."""
+    learning_rate: float = 1e-4
+    """Adam learning rate of actor and critics."""
+    buffer_size: int = 150_000
+    """Replay buffer size."""
+    batch_size: int = 256
+    """Mini-batch size."""
+    learning_starts: int = 1000
+    """Env steps before the first update (the policy acts from the start)."""
+    train_freq: int = 2
+    """One update every this many env steps."""
+    n_steps: int = 3
+    """n-step returns."""
+    gamma: float = 0.99
+    """Discount."""
+    tau: float = 0.01
+    """Soft-update rate of the targets."""
+    exploration_std: float = 0.1
+    """Std of the Gaussian exploration noise."""
+    eval_every: int = 2000
+    """Env steps between evaluations."""
+    eval_episodes: int = 5
+    """Episodes per evaluation (deterministic policy, success at the final step)."""
+    checkpoint_every: int = 10_000
+    """Env steps between checkpoints."""
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        if self.semantic not in SEMANTIC_SOURCES:
+            raise ValueError(f"unknown semantic source {self.semantic!r}; choose one of {', '.join(SEMANTIC_SOURCES)}")
+        if self.motion is not None and self.motion not in ("flow", "uniform", "state", "none"):
+            raise ValueError(f"unknown motion source {self.motion!r}; choose flow, uniform, state or none")
+        if self.features not in ("standardized", "raw"):
+            raise ValueError(f"unknown features {self.features!r}; choose standardized or raw")
+        if self.marginal not in ("public-code", "paper"):
+            raise ValueError(f"unknown marginal preset {self.marginal!r}; choose public-code or paper")
+        if self.semantic == "manual" and not self.semantic_indices and self.method in ("koi", "koi-no-mcm"):
+            raise ValueError("semantic=manual needs semantic_indices (0-based, one per subgoal)")
+        for name in ("steps", "bc_steps", "eval_every", "eval_episodes", "checkpoint_every", "num_demos",
+                     "max_episode_steps", "batch_size", "buffer_size", "train_freq", "n_steps"):
+            minimum = 0 if name in ("steps", "bc_steps") else 1
+            if getattr(self, name) < minimum:
+                raise ValueError(f"`{name}` must be >= {minimum}, got {getattr(self, name)}")
+
+    def key_state_recipe(self) -> tuple[str | None, str]:
+        """(semantic source or None for the uniform marginal, motion source) for this method."""
+        semantic, motion = METHODS[self.method]
+        if semantic == "task":
+            semantic = self.semantic
+        if semantic is None:
+            return None, "none"
+        return semantic, self.motion or motion
+
+    def to_json(self) -> dict[str, Any]:
+        data = asdict(self)
+        return {key: list(value) if isinstance(value, tuple) else value for key, value in data.items()}
+
+
+def config_from_json(data: dict[str, Any]) -> TrainConfig:
+    """Rebuild a config from config.json (extra keys such as versions are ignored)."""
+    known = {f.name for f in fields(TrainConfig)}
+    values: dict[str, Any] = {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()
+              if key in known}
+    return TrainConfig(**values)
+
+
+def dumps(config: TrainConfig, **extra: Any) -> str:
+    """The config as indented JSON, with extra top-level entries (versions, git revision)."""
+    return json.dumps({**config.to_json(), **extra}, indent=2, sort_keys=False)

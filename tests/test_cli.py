@@ -1,0 +1,125 @@
+import csv
+import json
+
+import pytest
+from koi_sb3_cli.main import app
+from typer.testing import CliRunner
+
+from koi_sb3.config import TrainConfig
+from koi_sb3.pipeline import train
+
+runner = CliRunner()
+TINY = ["--set", "max_episode_steps=60", "--set", "learning_starts=100", "--set", "batch_size=64",
+        "--set", "checkpoint_every=200", "--bc-steps", "20", "--eval-every", "200", "--eval-episodes", "1"]
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("demos")
+    result = invoke("collect", "--task", "drawer-open-v3", "--episodes", "1", "--out", folder)
+    assert result.exit_code == 0, result.output
+    return folder / "demos.npz"
+
+
+@pytest.mark.parametrize("command", ["collect", "keystates", "train", "evaluate", "plot", "reward"])
+def test_every_command_has_help(command):
+    result = invoke(command, "--help")
+    assert result.exit_code == 0 and "Usage" in result.output
+
+
+def test_unknown_task_lists_valid_ones(tmp_path):
+    result = invoke("collect", "--task", "drawer-opn-v3", "--out", tmp_path)
+    assert result.exit_code == 2
+    assert "unknown Meta-World task 'drawer-opn-v3'" in result.output and "drawer-open-v3" in result.output
+
+
+def test_unwritable_output_is_named(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    result = invoke("collect", "--out", blocker / "demos")
+    assert result.exit_code == 1 and "cannot create the output folder" in result.output
+
+
+def test_bad_train_options(tmp_path):
+    result = invoke("train", "--method", "gail", "--out", tmp_path / "r", "--dry-run")
+    assert result.exit_code == 2 and "unknown method 'gail'" in result.output
+    result = invoke("train", "--set", "colour=red", "--dry-run")
+    assert result.exit_code == 2 and "KEY one of" in result.output
+    result = invoke("train", "--indices", "a,b", "--dry-run")
+    assert result.exit_code == 2 and "comma-separated integers" in result.output
+
+
+def test_dry_run_prints_resolved_config():
+    result = invoke("train", "--method", "rot", "--steps", "123", "--set", "n_critics=1", "--dry-run")
+    assert result.exit_code == 0
+    data = json.loads(result.output)
+    assert data["method"] == "rot" and data["steps"] == 123 and data["n_critics"] == 1
+    assert data["versions"]["stable-baselines3"] and "git_revision" in data
+
+
+def test_keystates_command(demo_file):
+    result = invoke("keystates", demo_file, "--semantic", "info", "--motion", "flow")
+    assert result.exit_code == 0, result.output
+    saved = json.loads(demo_file.with_name("demos.keystates.json").read_text())
+    assert saved["index_base"] == 0 and len(saved["demos"][0]["semantic"]) == 2
+    assert demo_file.with_name("demos.keystates.png").exists() and demo_file.with_name("demos.marginal.png").exists()
+    result = invoke("keystates", demo_file, "--semantic", "manual", "--indices", "5,500")
+    assert result.exit_code == 2 and "0-based" in result.output
+
+
+def test_train_evaluate_reward_plot(demo_file, tmp_path):
+    run = tmp_path / "run"
+    result = invoke("train", "--steps", "400", "--out", run, "--demos", demo_file, *TINY)
+    assert result.exit_code == 0, result.output
+    for name in ("config.json", "keystates.json", "evaluations.csv", "final_model.zip", "learning_curve.png",
+                 "logs/from_step_0/progress.csv", "checkpoints/latest.zip"):
+        assert (run / name).exists(), name
+    steps = [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())]
+    assert steps == [0, 200, 400]
+    again = invoke("train", "--steps", "400", "--out", run, "--demos", demo_file)
+    assert again.exit_code == 2 and "already holds a run" in again.output
+
+    rollout = tmp_path / "rollout.npz"
+    result = invoke("evaluate", run / "final_model.zip", "--episodes", "1", "--save-rollout", rollout)
+    assert result.exit_code == 0 and "success rate" in result.output and rollout.exists()
+    invoke("keystates", demo_file)
+    result = invoke("reward", demo_file, rollout, "--out", tmp_path / "ot.png")
+    assert result.exit_code == 0 and "KOI" in result.output and (tmp_path / "ot.png").exists()
+    result = invoke("plot", run, "--out", tmp_path / "curves.png")
+    assert result.exit_code == 0 and (tmp_path / "curves.csv").exists()
+
+
+class InterruptAt:
+    """The progress protocol of `train`, pressing Ctrl-C at a given step."""
+
+    def __init__(self, step):
+        self.step = step
+
+    def start(self, total, done):
+        pass
+
+    def advance(self, step):
+        if step == self.step:
+            raise KeyboardInterrupt
+
+    def evaluated(self, step, result):
+        pass
+
+
+def test_ctrl_c_leaves_a_checkpoint_that_resume_continues(demo_file, tmp_path):
+    config = TrainConfig(steps=600, demos=str(demo_file), max_episode_steps=60, learning_starts=100, batch_size=64,
+                         bc_steps=20, eval_every=200, eval_episodes=1, checkpoint_every=10_000)
+    run = tmp_path / "run"
+    first = train(config, run, progress=InterruptAt(350))
+    assert first.interrupted and (run / "checkpoints" / "latest.zip").exists()
+    state = json.loads((run / "checkpoints" / "state.json").read_text())
+    assert state["num_timesteps"] == 350 and state["reward_scale"] > 0
+    result = invoke("train", "--out", run, "--resume")
+    assert result.exit_code == 0, result.output
+    steps = [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())]
+    assert steps == [0, 200, 400, 600]
+    assert (run / "logs" / "from_step_350" / "progress.csv").exists()
