@@ -94,7 +94,8 @@ def collect(
     episodes: Annotated[int, typer.Option(help="Successful demos to record (demo k on task variation k).")] = 1,
     out: Annotated[Path, typer.Option(help="Folder for demos.npz.")] = Path("demos"),
     task_seed: Annotated[int, typer.Option(help=HELP["task_seed"])] = 0,
-    max_steps: Annotated[int, typer.Option(help="Step limit of an expert episode.")] = 150,
+    max_steps: Annotated[int, typer.Option(help="Step limit of an expert episode (cut at success + margin).")]
+    = 500,
     success_margin: Annotated[int, typer.Option(help="Steps kept after the first success.")] = 10,
 ) -> None:
     """Record scripted-expert demos (with frames) into OUT/demos.npz."""
@@ -162,7 +163,7 @@ def train(
     motion: Annotated[str | None, typer.Option(help=HELP["motion"])] = None,
     marginal: Annotated[str, typer.Option(help=HELP["marginal"])] = "public-code",
     bc_steps: Annotated[int, typer.Option(help=HELP["bc_steps"])] = 2000,
-    bc_weight_mode: Annotated[str, typer.Option(help=HELP["bc_weight_mode"])] = "qfilter",
+    bc_weight_mode: Annotated[str, typer.Option(help=HELP["bc_weight_mode"])] = "linear",
     eval_every: Annotated[int, typer.Option(help=HELP["eval_every"])] = 2000,
     eval_episodes: Annotated[int, typer.Option(help=HELP["eval_episodes"])] = 5,
     paper_network: Annotated[bool, typer.Option(help="Use the paper's 1024-unit layers (about 5x slower).")]

@@ -3,7 +3,7 @@
 What changes from :class:`stable_baselines3.DDPG`, and why:
 
 * ``train()``: the actor loss becomes
-  ``-(1 - lam) * Q(s, pi(s)) + alpha * lam * ||a_d - pi(s_d)||`` (ROT / KOI);
+  ``-(1 - lam) * Q(s, a) + alpha * lam * L_BC`` (ROT / KOI; see :meth:`KOIDDPG.actor_loss`);
   TD3's ``train`` computes the actor loss inline, so it is overridden whole,
   with the critic update unchanged.
 * The replay buffer is :class:`koi_sb3.buffers.EpisodeRewardReplayBuffer`: it
@@ -60,12 +60,21 @@ class KOIDDPG(DDPG):
             paper's real robot used 0.9), ``"linear"`` (``bc_linear_schedule``), ``"off"``
             (plain DDPG actor loss from the BC start: the public code's default).
         bc_alpha: weight of the BC term (0.03).
+        bc_loss_form: ``"gaussian-nll"`` (the public ROT/KOI code: the Gaussian negative
+            log-likelihood of the demo action under the policy with the exploration std,
+            about ``||a_d - pi(s_d)||^2 / (2 * 0.1^2)``) or ``"norm"`` (the paper's
+            ``||a_d - pi(s_d)||``, some 50x weaker near the demo).
         bc_constant: ``lam`` for ``"constant"``.
         bc_linear_schedule: ``(start, end, env_steps)`` for ``"linear"``: ``lam`` goes from
             ``start`` to ``end`` over that many env steps (the paper's linear(1, 0.1, 20000)).
         exploration_std: std of the Gaussian exploration noise on [-1, 1] actions (0.1).
+        actor_noise_std: std of the noise on the policy's action inside the actor loss and
+            the Q-filter (the public code samples it); ``exploration_std`` when None.
         random_warmup: take uniform random actions before ``learning_starts`` (SB3's
             default behaviour); False lets the (BC) policy act from the start.
+        critic_warmup_steps: env steps after ``learning_starts`` during which only the critic
+            is updated, so that the Q-filter compares values the critic has learned rather
+            than a random critic's (not in the paper; 0 updates both from the start).
         success_bonus: added to each step's reward in a successful episode.
         reward_info_key: the info key with the episode's rewards (see the buffer); None
             lets the learner write rewards itself.
@@ -87,8 +96,11 @@ class KOIDDPG(DDPG):
         bc_alpha: float = 0.03,
         bc_constant: float = 0.9,
         bc_linear_schedule: tuple[float, float, int] = (1.0, 0.1, 20_000),
+        bc_loss_form: Literal["gaussian-nll", "norm"] = "gaussian-nll",
         exploration_std: float = 0.1,
+        actor_noise_std: float | None = None,
         random_warmup: bool = False,
+        critic_warmup_steps: int = 0,
         success_bonus: float = 0.0,
         reward_info_key: str | None = "koi",
         learning_rate: float | Schedule = 1e-4,
@@ -114,6 +126,10 @@ class KOIDDPG(DDPG):
             raise ValueError(f"`bc_alpha` must be >= 0, got {bc_alpha}")
         if not 0.0 <= bc_constant <= 1.0:
             raise ValueError(f"`bc_constant` must be in [0, 1], got {bc_constant}")
+        if bc_loss_form not in ("gaussian-nll", "norm"):
+            raise ValueError(f"`bc_loss_form` must be 'gaussian-nll' or 'norm', got {bc_loss_form!r}")
+        if critic_warmup_steps < 0:
+            raise ValueError(f"`critic_warmup_steps` must be >= 0, got {critic_warmup_steps}")
         if exploration_std < 0:
             raise ValueError(f"`exploration_std` must be >= 0, got {exploration_std}")
         policy_kwargs = {"net_arch": [256, 256], "n_critics": 2, **(policy_kwargs or {})}
@@ -130,8 +146,11 @@ class KOIDDPG(DDPG):
         self.bc_alpha = bc_alpha
         self.bc_constant = bc_constant
         self.bc_linear_schedule = tuple(bc_linear_schedule)
+        self.bc_loss_form = bc_loss_form
         self.exploration_std = exploration_std
+        self.actor_noise_std = exploration_std if actor_noise_std is None else actor_noise_std
         self.random_warmup = random_warmup
+        self.critic_warmup_steps = critic_warmup_steps
         self._pending_demos = list(demos)
         if _init_setup_model:
             self._setup_model()
@@ -232,8 +251,12 @@ class KOIDDPG(DDPG):
 
     # ---- the actor loss ---------------------------------------------------------------------------
 
+    def _q(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """``min`` over the Q heads (the public code's actor and Q-filter use the min), ``(B, 1)``."""
+        return th.cat(self.critic(observations, actions), dim=1).min(dim=1, keepdim=True).values
+
     def bc_weight(self, observations: th.Tensor, q_policy: th.Tensor) -> th.Tensor:
-        """``lam`` for a batch: see ``bc_weight_mode``. ``q_policy`` is ``Q(s, pi(s))``, ``(B, 1)``."""
+        """``lam`` for a batch (see ``bc_weight_mode``); ``q_policy`` is ``Q(s, a)``, ``(B, 1)``."""
         if self.bc_weight_mode == "off" or len(self.demo_observations) == 0:
             return th.zeros((), device=self.device)
         if self.bc_weight_mode == "constant":
@@ -243,19 +266,39 @@ class KOIDDPG(DDPG):
             progress = min(1.0, self.num_timesteps / max(float(duration), 1.0))
             return th.tensor(start + (end - start) * progress, device=self.device)
         with th.no_grad():
-            q_bc = self.critic.q1_forward(observations, self.bc_actor(observations))
+            q_bc = self._q(observations, self.bc_actor(observations))
             return (q_bc > q_policy.detach()).float().mean()
 
+    def bc_loss(self, demo_observations: th.Tensor, demo_actions: th.Tensor) -> th.Tensor:
+        """The BC term on a demo batch, by ``bc_loss_form``.
+
+        ``"gaussian-nll"`` (public code): ``-log N(a_d; pi(s_d), std^2)`` summed over action
+        dims, with the exploration std; ``"norm"`` (the paper's formula): ``||a_d - pi(s_d)||``.
+        """
+        error = demo_actions - self.actor(demo_observations)
+        if self.bc_loss_form == "norm":
+            return th.linalg.vector_norm(error, dim=1).mean()
+        std = max(self.actor_noise_std, 1e-3)
+        log_normaliser = float(np.log(std) + 0.5 * np.log(2 * np.pi))
+        return (error.pow(2) / (2 * std**2) + log_normaliser).sum(dim=1).mean()
+
     def actor_loss(self, observations: th.Tensor) -> tuple[th.Tensor, dict[str, float]]:
-        """``-(1 - lam) Q(s, pi(s)) + alpha lam ||a_d - pi(s_d)||`` on a replay batch of observations."""
-        q_policy = self.critic.q1_forward(observations, self.actor(observations))
+        """``-(1 - lam) Q(s, a) + alpha lam L_BC(s_d, a_d)`` on a replay batch of observations.
+
+        As in the public code, ``a = clip(pi(s) + clip(N(0, std), -0.3, 0.3), -1, 1)`` is a
+        sampled action (std = ``actor_noise_std``; 0 gives DDPG's ``a = pi(s)``).
+        """
+        actions = self.actor(observations)
+        if self.actor_noise_std > 0:
+            noise = (th.randn_like(actions) * self.actor_noise_std).clamp(-0.3, 0.3)
+            actions = (actions + noise).clamp(-1.0, 1.0)
+        q_policy = self._q(observations, actions)
         lam = self.bc_weight(observations, q_policy)
         loss = -(1.0 - lam) * q_policy.mean()
         stats = {"lambda": float(lam), "q_policy": q_policy.detach().mean().item()}
         if float(lam) > 0 and self.bc_alpha > 0:
             index = th.randint(len(self.demo_observations), (observations.shape[0],), device=self.device)
-            error = self.demo_actions[index] - self.actor(self.demo_observations[index])
-            bc_loss = th.linalg.vector_norm(error, dim=1).mean()
+            bc_loss = self.bc_loss(self.demo_observations[index], self.demo_actions[index])
             loss = loss + self.bc_alpha * lam * bc_loss
             stats["bc_loss"] = bc_loss.item()
         return loss, stats
@@ -285,7 +328,8 @@ class KOIDDPG(DDPG):
             critic_loss.backward()
             self.critic.optimizer.step()
 
-            if self._n_updates % self.policy_delay == 0:
+            actor_warm = self.num_timesteps > self.learning_starts + self.critic_warmup_steps
+            if actor_warm and self._n_updates % self.policy_delay == 0:
                 actor_loss, stats = self.actor_loss(replay_data.observations)
                 actor_losses.append(actor_loss.item())
                 stats_log.append(stats)

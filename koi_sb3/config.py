@@ -86,8 +86,8 @@ class TrainConfig:
     """Batch size of BC pretraining."""
     bc_learning_rate: float = 1e-4
     """Learning rate of BC pretraining."""
-    bc_weight_mode: str = "qfilter"
-    """lam of the BC regulariser: qfilter | constant | linear | off."""
+    bc_weight_mode: str = "linear"
+    """lam of the BC regulariser: linear (the paper's linear(1, 0.1, 20000)) | qfilter | constant | off."""
     bc_alpha: float = 0.03
     """Weight alpha of the BC regulariser."""
     net_arch: tuple[int, ...] = (256, 256)
@@ -112,6 +112,12 @@ class TrainConfig:
     """Soft-update rate of the targets."""
     exploration_std: float = 0.1
     """Std of the Gaussian exploration noise."""
+    critic_warmup_steps: int = 0
+    """Env steps after learning_starts with critic-only updates (not in the paper)."""
+    bc_loss_form: str = "gaussian-nll"
+    """BC term: gaussian-nll (public code) or norm (the paper's ||a_d - pi(s_d)||)."""
+    torch_threads: int = 0
+    """Torch CPU threads; 0 keeps torch's default (use 1 per process for parallel runs)."""
     eval_every: int = 2000
     """Env steps between evaluations."""
     eval_episodes: int = 5

@@ -68,27 +68,31 @@ EVALUATIONS_HEADER = ("step", "success_rate", "mean_return", "episodes")
 # ---- demonstrations ------------------------------------------------------------------------------
 
 def collect_demos(task: str, episodes: int, out: str | os.PathLike[str], *, task_seed: int = 0,
-                  max_steps: int = 150, success_margin: int = 10, render: bool = True,
-                  image_size: int = 84) -> list[Demonstration]:
+                  max_steps: int = 500, success_margin: int = 10, render: bool = True,
+                  image_size: int = 84, max_failures: int = 5) -> list[Demonstration]:
     """Record ``episodes`` successful scripted-expert demos and write them to ``out`` (.npz).
 
     Demo k is recorded on task variation k (of ``task_seed``'s 50); a variation where
-    the expert fails is skipped. The file is written once, atomically, at the end.
+    the expert fails within ``max_steps`` is skipped, and ``max_failures`` failures in a
+    row end the search. The file is written once, atomically, at the end.
     """
     check_task(task)
     if not 1 <= episodes <= 50:
         raise ValueError(f"`episodes` must be between 1 and 50 (one per task variation), got {episodes}")
     out = Path(out)
     demos: list[Demonstration] = []
+    failures = 0
     for variation in range(50):
         demo = record_expert_demo(task, task_seed, task_variation=variation, max_steps=max_steps,
                                   success_margin=success_margin, render=render, image_size=image_size)
+        failures = 0 if demo is not None else failures + 1
         if demo is not None:
             demos.append(demo)
-        if len(demos) == episodes:
+        if len(demos) == episodes or failures == max_failures:
             break
     if len(demos) < episodes:
-        raise RuntimeError(f"the scripted expert succeeded on only {len(demos)} of 50 variations of {task}")
+        raise RuntimeError(f"the scripted expert of {task} succeeded {len(demos)} times before failing "
+                           f"{failures} times in a row within {max_steps} steps; {episodes} demos were asked for")
     save_demos(out, demos)
     return demos
 
@@ -267,7 +271,9 @@ def build_training_env(config: TrainConfig, demos: Sequence[Demonstration], key_
 def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration]) -> KOIDDPG:
     return KOIDDPG(
         "MlpPolicy", env, demos=demos, bc_weight_mode=config.bc_weight_mode,  # type: ignore[arg-type]
-        bc_alpha=config.bc_alpha, exploration_std=config.exploration_std, learning_rate=config.learning_rate,
+        bc_alpha=config.bc_alpha, bc_loss_form=config.bc_loss_form,  # type: ignore[arg-type]
+        exploration_std=config.exploration_std, critic_warmup_steps=config.critic_warmup_steps,
+        learning_rate=config.learning_rate,
         buffer_size=config.buffer_size, learning_starts=config.learning_starts, batch_size=config.batch_size,
         tau=config.tau, gamma=config.gamma, train_freq=config.train_freq, n_steps=config.n_steps,
         policy_kwargs={"net_arch": list(config.net_arch), "n_critics": config.n_critics}, seed=config.seed,
@@ -300,6 +306,10 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
     """
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
+    if config.torch_threads > 0:
+        import torch
+
+        torch.set_num_threads(config.torch_threads)
     state: dict[str, Any] = {}
     if resume:
         if not config_path.is_file():
@@ -322,8 +332,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
     else:
         if config.demos:
             raise FileNotFoundError(f"demo file {demo_path} does not exist (record one with `koi-sb3 collect`)")
-        demos = collect_demos(config.task, config.num_demos, demo_path, task_seed=config.task_seed,
-                              max_steps=config.max_episode_steps)
+        demos = collect_demos(config.task, config.num_demos, demo_path, task_seed=config.task_seed)
     key_states = key_states_for(config, demos)
     save_key_states(run_dir / "keystates.json", key_states)
 

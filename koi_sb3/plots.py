@@ -48,8 +48,12 @@ def _read_run(run_dir: Path) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
     return config, steps[order], success[order]
 
 
-def learning_curve_data(run_dirs: Sequence[str | os.PathLike[str]]) -> list[dict[str, Any]]:
+def learning_curve_data(run_dirs: Sequence[str | os.PathLike[str]],
+                        label_of: Callable[[Path, dict[str, Any]], str] | None = None) -> list[dict[str, Any]]:
     """Success rate against env steps, mean and std over the seeds of each (task, method).
+
+    ``label_of(run_dir, config)`` names a run's group (its method when None), so that
+    variants of one method can be compared.
 
     Each run's evaluations are interpolated linearly onto the union of all runs' steps
     of the group (held constant past a run's last evaluation).
@@ -60,8 +64,9 @@ def learning_curve_data(run_dirs: Sequence[str | os.PathLike[str]]) -> list[dict
     groups: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
     for run_dir in run_dirs:
         config, steps, success = _read_run(Path(run_dir))
+        label = config["method"] if label_of is None else label_of(Path(run_dir), config)
         if len(steps):
-            groups[(config["task"], config["method"])].append((steps, success))
+            groups[(config["task"], label)].append((steps, success))
     rows = []
     for (task, method), runs in sorted(groups.items()):
         grid = np.unique(np.concatenate([steps for steps, _ in runs]))
@@ -73,9 +78,10 @@ def learning_curve_data(run_dirs: Sequence[str | os.PathLike[str]]) -> list[dict
 
 
 def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]], out_png: str | os.PathLike[str],
-                         out_csv: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
+                         out_csv: str | os.PathLike[str] | None = None,
+                         label_of: Callable[[Path, dict[str, Any]], str] | None = None) -> list[dict[str, Any]]:
     """One panel per task, one line per method: mean success rate +- 1 std over seeds."""
-    rows = learning_curve_data(run_dirs)
+    rows = learning_curve_data(run_dirs, label_of)
     if not rows:
         raise ValueError("no evaluations found in the given run directories")
     tasks = sorted({r["task"] for r in rows})

@@ -171,3 +171,26 @@ def test_real_metaworld_short_run(tmp_path):
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
     for metric in ("rollout/success_rate", "rollout/ot_reward_mean", "train/lambda", "train/bc_loss", "bc/loss"):
         assert metric in header
+
+
+def test_bc_loss_forms_match_their_formulas(cartpole_demo):
+    env = wrapped_cartpole(cartpole_demo)
+    observations = th.as_tensor(cartpole_demo.observations[:8], dtype=th.float32)
+    targets = th.full((8, 1), 0.25)
+    nll_model = KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], exploration_std=0.1, **SMALL)
+    error = targets - nll_model.actor(observations)
+    expected = (error**2 / (2 * 0.01) + np.log(0.1) + 0.5 * np.log(2 * np.pi)).sum(1).mean()
+    assert nll_model.bc_loss(observations, targets).item() == pytest.approx(expected.item(), rel=1e-5)
+    norm_model = KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], bc_loss_form="norm", **SMALL)
+    error = targets - norm_model.actor(observations)
+    assert norm_model.bc_loss(observations, targets).item() == pytest.approx(error.abs().mean().item(), rel=1e-5)
+
+
+def test_critic_warmup_leaves_the_actor_alone(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], critic_warmup_steps=10_000,
+                    **SMALL)
+    actor_before = [p.clone() for p in model.actor.parameters()]
+    critic_before = [p.clone() for p in model.critic.parameters()]
+    model.learn(300)
+    assert all(th.equal(a, b) for a, b in zip(actor_before, model.actor.parameters(), strict=True))
+    assert not all(th.equal(a, b) for a, b in zip(critic_before, model.critic.parameters(), strict=True))

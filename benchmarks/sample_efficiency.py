@@ -1,0 +1,152 @@
+"""Sample efficiency: methods x tasks x seeds with the koi-sb3 pipeline, run in parallel processes.
+
+    python benchmarks/sample_efficiency.py --tasks drawer-open-v3 bin-picking-v3 --methods koi rot bc \
+        --seeds 0 1 2 --steps 20000 --name sample_efficiency
+
+Each run goes to ROOT/TASK/LABEL/seedS (LABEL is the method, or METHOD[VARIANT] with
+--variant); finished runs are skipped, so an interrupted grid continues where it
+stopped. Results: docs/results/NAME.json, docs/figures/NAME.png (and .csv), and a
+table printed last: success rate at fixed steps (mean +- std over seeds) and the
+env steps each seed needed to reach 50% and 80% success.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_one(job: dict[str, Any]) -> str:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from koi_sb3.config import TrainConfig
+    from koi_sb3.pipeline import train
+
+    config = replace(TrainConfig(), **job["config"])
+    run_dir = Path(job["run_dir"])
+    if (run_dir / "final_model.zip").exists():
+        return f"{run_dir} (done before)"
+    if (run_dir / "checkpoints" / "state.json").exists():
+        train(config, run_dir, resume=True)
+    else:
+        if (run_dir / "config.json").exists():  # started but never checkpointed: start again
+            for path in sorted(run_dir.rglob("*"), reverse=True):
+                path.unlink() if path.is_file() else path.rmdir()
+        train(config, run_dir)
+    return str(run_dir)
+
+
+def parse_value(text: str) -> Any:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        return text
+    return tuple(value) if isinstance(value, list) else value
+
+
+def steps_to(steps: np.ndarray, success: np.ndarray, threshold: float) -> int | None:
+    reached = np.flatnonzero(success >= threshold)
+    return int(steps[reached[0]]) if reached.size else None
+
+
+def summarise(run_dirs: list[Path], report_steps: list[int]) -> list[dict[str, Any]]:
+    from koi_sb3.plots import _read_run
+
+    groups: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = {}
+    for run_dir in run_dirs:
+        config, steps, success = _read_run(run_dir)
+        groups.setdefault((config["task"], run_dir.parent.name), []).append((steps, success))
+    results = []
+    for (task, label), runs in sorted(groups.items()):
+        at = {}
+        for step in report_steps:
+            values = [float(np.interp(step, s, v)) for s, v in runs]
+            at[str(step)] = {"mean": float(np.mean(values)), "std": float(np.std(values))}
+        results.append({
+            "task": task, "method": label, "seeds": len(runs), "success_at": at,
+            "steps_to_50": [steps_to(s, v, 0.5) for s, v in runs],
+            "steps_to_80": [steps_to(s, v, 0.8) for s, v in runs],
+        })
+    return results
+
+
+def format_steps(values: list[int | None]) -> str:
+    reached = [v for v in values if v is not None]
+    if not reached:
+        return f"never (0/{len(values)})"
+    return f"{np.mean(reached):.0f} ({len(reached)}/{len(values)})"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["drawer-open-v3", "bin-picking-v3"])
+    parser.add_argument("--methods", nargs="+", default=["koi", "rot", "bc"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--eval-every", type=int, default=2000)
+    parser.add_argument("--eval-episodes", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=2, help="parallel processes (one per core)")
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                        help="TrainConfig field for every run")
+    parser.add_argument("--variant", default="", help="label suffix for runs with --set overrides")
+    parser.add_argument("--root", type=Path, default=REPO / "runs" / "bench")
+    parser.add_argument("--name", default="sample_efficiency", help="results file name in docs/")
+    args = parser.parse_args()
+
+    overrides = dict((key, parse_value(value)) for key, _, value in (s.partition("=") for s in args.settings))
+    jobs = []
+    for task in args.tasks:
+        for method in args.methods:
+            label = f"{method}[{args.variant}]" if args.variant else method
+            for seed in args.seeds:
+                config = {"task": task, "method": method, "seed": seed, "steps": args.steps,
+                          "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "torch_threads": 1,
+                          "checkpoint_every": max(args.steps // 4, 1000), **overrides}
+                jobs.append({"config": config, "run_dir": str(args.root / task / label / f"seed{seed}")})
+    start = time.time()
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(run_one, job) for job in jobs]
+        for future in as_completed(futures):
+            print(f"[{time.time() - start:6.0f}s] finished {future.result()}", flush=True)
+    wall = time.time() - start
+
+    from koi_sb3.plots import plot_learning_curves
+
+    run_dirs = [Path(job["run_dir"]) for job in jobs]
+    report_steps = sorted({args.steps // 4, args.steps // 2, 3 * args.steps // 4, args.steps})
+    results = summarise(run_dirs, report_steps)
+    figure = REPO / "docs" / "figures" / f"{args.name}.png"
+    plot_learning_curves(run_dirs, figure, figure.with_suffix(".csv"), label_of=lambda d, c: d.parent.name)
+    payload = {
+        "command": "python " + " ".join(sys.argv), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "date": time.strftime("%Y-%m-%d"), "wall_seconds": round(wall), "overrides": {k: str(v) for k, v in
+                                                                                     overrides.items()},
+        "results": results,
+    }
+    out = REPO / "docs" / "results" / f"{args.name}.json"
+    out.write_text(json.dumps(payload, indent=1) + "\n")
+
+    print(f"\n{'task':24s} {'method':22s} " + " ".join(f"@{s:>6d}" for s in report_steps)
+          + "   steps to 50%      steps to 80%")
+    for r in results:
+        cells = " ".join(f"{r['success_at'][str(s)]['mean']:.2f}±{r['success_at'][str(s)]['std']:.2f}"
+                         for s in report_steps)
+        print(f"{r['task']:24s} {r['method']:22s} {cells}   {format_steps(r['steps_to_50']):16s}  "
+              f"{format_steps(r['steps_to_80'])}")
+    print(f"\nwrote {out} and {figure} ({wall:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
