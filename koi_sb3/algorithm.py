@@ -275,7 +275,9 @@ class KOIDDPG(DDPG):
         ``"gaussian-nll"`` (public code): ``-log N(a_d; pi(s_d), std^2)`` summed over action
         dims, with the exploration std; ``"norm"`` (the paper's formula): ``||a_d - pi(s_d)||``.
         """
-        error = demo_actions - self.actor(demo_observations)
+        return self._bc_loss_of(demo_actions - self.actor(demo_observations))
+
+    def _bc_loss_of(self, error: th.Tensor) -> th.Tensor:
         if self.bc_loss_form == "norm":
             return th.linalg.vector_norm(error, dim=1).mean()
         std = max(self.actor_noise_std, 1e-3)
@@ -288,7 +290,15 @@ class KOIDDPG(DDPG):
         As in the public code, ``a = clip(pi(s) + clip(N(0, std), -0.3, 0.3), -1, 1)`` is a
         sampled action (std = ``actor_noise_std``; 0 gives DDPG's ``a = pi(s)``).
         """
-        actions = self.actor(observations)
+        batch = observations.shape[0]
+        use_bc = self.bc_weight_mode != "off" and self.bc_alpha > 0 and len(self.demo_observations) > 0
+        if use_bc:
+            # One actor forward for the replay batch and an equally large demo batch.
+            index = th.randint(len(self.demo_observations), (batch,), device=self.device)
+            outputs = self.actor(th.cat([observations, self.demo_observations[index]]))
+            actions, demo_predictions = outputs[:batch], outputs[batch:]
+        else:
+            actions = self.actor(observations)
         if self.actor_noise_std > 0:
             noise = (th.randn_like(actions) * self.actor_noise_std).clamp(-0.3, 0.3)
             actions = (actions + noise).clamp(-1.0, 1.0)
@@ -296,9 +306,8 @@ class KOIDDPG(DDPG):
         lam = self.bc_weight(observations, q_policy)
         loss = -(1.0 - lam) * q_policy.mean()
         stats = {"lambda": float(lam), "q_policy": q_policy.detach().mean().item()}
-        if float(lam) > 0 and self.bc_alpha > 0:
-            index = th.randint(len(self.demo_observations), (observations.shape[0],), device=self.device)
-            bc_loss = self.bc_loss(self.demo_observations[index], self.demo_actions[index])
+        if use_bc and float(lam) > 0:
+            bc_loss = self._bc_loss_of(self.demo_actions[index] - demo_predictions)
             loss = loss + self.bc_alpha * lam * bc_loss
             stats["bc_loss"] = bc_loss.item()
         return loss, stats
@@ -330,11 +339,15 @@ class KOIDDPG(DDPG):
 
             actor_warm = self.num_timesteps > self.learning_starts + self.critic_warmup_steps
             if actor_warm and self._n_updates % self.policy_delay == 0:
+                # The critic's weights get no gradient from the actor loss (SB3 computes and then
+                # discards it); freezing them skips that part of the backward pass.
+                self.critic.requires_grad_(False)
                 actor_loss, stats = self.actor_loss(replay_data.observations)
                 actor_losses.append(actor_loss.item())
                 stats_log.append(stats)
                 self.actor.optimizer.zero_grad()
                 actor_loss.backward()
+                self.critic.requires_grad_(True)
                 self.actor.optimizer.step()
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
                 polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)

@@ -33,6 +33,7 @@ __all__ = [
     "best_demo_rewards",
     "cosine_cost",
     "ot_rewards",
+    "sinkhorn_batch",
 ]
 
 
@@ -187,6 +188,84 @@ def ot_rewards(
                     marginal_error=float(np.abs(plan.sum(axis=0) - nu).sum()))
 
 
+def sinkhorn_batch(
+    agent_weights: np.ndarray,
+    expert_weights: np.ndarray,
+    cost: np.ndarray,
+    reg: float = 0.01,
+    max_iter: int = 100,
+    stop_threshold: float = 1e-9,
+) -> np.ndarray:
+    """D entropic OT problems that share the agent side, solved together.
+
+    Repeats ``ot.sinkhorn``'s Sinkhorn-Knopp iterations step for step (the ``v``
+    update, then ``u``; the marginal error checked every 10th iteration; each problem
+    stops on its own), so each plan equals ``ot.sinkhorn(agent_weights,
+    expert_weights[k], cost[k], reg, max_iter, stop_threshold)`` to rounding. Demos of
+    different lengths are padded with zero-weight columns, which get ``v = 0``.
+
+    Args:
+        agent_weights: ``(T,)``, summing to 1.
+        expert_weights: ``(D, N)``, each row summing to 1 (zeros on padded columns).
+        cost: ``(D, T, N)``.
+
+    Returns:
+        ``(D, T, N)`` plans.
+
+    Example:
+        >>> import numpy as np, ot
+        >>> rng = np.random.default_rng(0)
+        >>> cost = rng.uniform(0, 2, size=(3, 5, 4))
+        >>> plans = sinkhorn_batch(np.full(5, 0.2), np.full((3, 4), 0.25), cost)
+        >>> reference = ot.sinkhorn(np.full(5, 0.2), np.full(4, 0.25), cost[1], 0.01, numItermax=100)
+        >>> bool(np.allclose(plans[1], reference))
+        True
+    """
+    problems, steps, width = cost.shape
+    # Kernels of a chunk stay in the CPU cache across iterations, as a single POT call's does.
+    chunk = max(1, _CACHE_BYTES // (steps * width * 8))
+    plans = [_sinkhorn_chunk(agent_weights, expert_weights[i: i + chunk], cost[i: i + chunk], reg, max_iter,
+                             stop_threshold) for i in range(0, problems, chunk)]
+    return np.concatenate(plans, axis=0)
+
+
+_CACHE_BYTES = 1024 * 1024
+
+
+def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, cost: np.ndarray, reg: float,
+                    max_iter: int, stop_threshold: float) -> np.ndarray:
+    kernel = np.exp(cost / -reg)  # (D, T, N)
+    problems, steps, _ = cost.shape
+    a = agent_weights[None, :]
+    u_out = np.full((problems, steps), 1.0 / steps)
+    v_out = np.zeros_like(expert_weights)
+    # Working copies hold the problems still iterating; a problem leaves them when it stops.
+    active = np.arange(problems)
+    u, v, b, k = u_out.copy(), v_out.copy(), expert_weights, kernel
+    for iteration in range(max_iter):
+        v_next = b / np.matmul(u[:, None, :], k)[:, 0, :]
+        u_next = a / np.matmul(k, v_next[:, :, None])[:, :, 0]
+        finished = None
+        # A zero in K^T u shows up as inf or NaN in v, so one finiteness check covers POT's three.
+        if not np.isfinite(u_next.sum() + v_next.sum()):
+            # Like POT: on numerical trouble keep the previous iterate and stop that problem.
+            broken = ~(np.isfinite(u_next).all(axis=1) & np.isfinite(v_next).all(axis=1))
+            u_next[broken], v_next[broken] = u[broken], v[broken]
+            finished = broken
+        u, v = u_next, v_next
+        if iteration % 10 == 0:
+            converged = np.linalg.norm(v * np.matmul(u[:, None, :], k)[:, 0, :] - b, axis=1) < stop_threshold
+            finished = converged if finished is None else finished | converged
+        if finished is not None and finished.any():
+            u_out[active[finished]], v_out[active[finished]] = u[finished], v[finished]
+            keep = ~finished
+            active, u, v, b, k = active[keep], u[keep], v[keep], b[keep], k[keep]
+            if len(active) == 0:
+                break
+    u_out[active], v_out[active] = u, v
+    return u_out[:, :, None] * kernel * v_out[:, None, :]
+
+
 def best_demo_rewards(
     agent: np.ndarray,
     experts: Sequence[np.ndarray],
@@ -199,7 +278,9 @@ def best_demo_rewards(
     """OT rewards against several demonstrations; the demo with the highest summed reward wins.
 
     As in the public ROT and KOI code, one OT problem is solved per demonstration
-    and the rewards of the best-matching one are kept (no averaging).
+    and the rewards of the best-matching one are kept (no averaging). One demo goes
+    to ``ot.sinkhorn``; several are solved together by :func:`sinkhorn_batch`, which
+    gives the same plans.
 
     Args:
         agent: ``(T, d)`` agent features.
@@ -219,11 +300,29 @@ def best_demo_rewards(
     weights: Sequence[np.ndarray | None] = [None] * len(experts) if expert_weights is None else expert_weights
     if len(weights) != len(experts):
         raise ValueError(f"got {len(experts)} demonstrations but {len(weights)} expert weight arrays")
-    results = [ot_rewards(agent, e, w, reg=reg, max_iter=max_iter, stop_threshold=stop_threshold)
-               for e, w in zip(experts, weights, strict=True)]
-    summed = np.array([r.rewards.sum() for r in results])
+    if len(experts) == 1:
+        result = ot_rewards(agent, experts[0], weights[0], reg=reg, max_iter=max_iter, stop_threshold=stop_threshold)
+        return DemoMatch(result.rewards, 0, result, np.array([result.rewards.sum()]))
+    if reg <= 0 or max_iter < 1:
+        raise ValueError(f"`reg` must be > 0 and `max_iter` >= 1, got {reg} and {max_iter}")
+    costs = [cosine_cost(agent, expert) for expert in experts]
+    nus = [_check_weights(f"expert_weights[{k}]", w, c.shape[1]) for k, (w, c) in enumerate(zip(weights, costs,
+                                                                                                strict=True))]
+    steps, longest = costs[0].shape[0], max(c.shape[1] for c in costs)
+    padded_cost = np.zeros((len(costs), steps, longest))
+    padded_nu = np.zeros((len(costs), longest))
+    for k, (c, nu) in enumerate(zip(costs, nus, strict=True)):
+        padded_cost[k, :, : c.shape[1]] = c
+        padded_nu[k, : c.shape[1]] = nu
+    plans = sinkhorn_batch(np.full(steps, 1.0 / steps), padded_nu, padded_cost, reg, max_iter, stop_threshold)
+    rewards = -(plans * padded_cost).sum(axis=2)
+    summed = rewards.sum(axis=1)
     best = int(np.argmax(summed))
-    return DemoMatch(rewards=results[best].rewards, demo_index=best, result=results[best], summed_rewards=summed)
+    width = costs[best].shape[1]
+    plan = plans[best, :, :width]
+    result = OTResult(rewards=rewards[best], plan=plan, cost=costs[best], total_cost=float(-summed[best]),
+                      marginal_error=float(np.abs(plan.sum(axis=0) - nus[best]).sum()))
+    return DemoMatch(rewards=rewards[best], demo_index=best, result=result, summed_rewards=summed)
 
 
 class RewardScaler:

@@ -118,3 +118,30 @@ def test_reward_scaler_fixes_scale_after_first_episode():
     assert RewardScaler(fixed_scale=3.0)(np.array([-1.0]))[0] == -3.0
     with pytest.raises(ValueError, match="fixed_scale"):
         RewardScaler(fixed_scale=-1.0)
+
+
+@pytest.mark.parametrize("lengths", [(40, 40, 40, 40, 40), (30, 55, 41), (20, 21)])
+def test_several_demos_match_a_loop_of_pot_calls(lengths):
+    rng = np.random.default_rng(sum(lengths))
+    agent = rng.normal(size=(60, 8))
+    experts = [agent[rng.integers(0, 60, n)] + rng.normal(scale=0.5, size=(n, 8)) for n in lengths]
+    weights = [rng.dirichlet(np.ones(n)) for n in lengths]
+    match = best_demo_rewards(agent, experts, weights)
+    loop = [ot_rewards(agent, e, w) for e, w in zip(experts, weights, strict=True)]
+    np.testing.assert_allclose(match.summed_rewards, [r.rewards.sum() for r in loop], atol=1e-8, rtol=0)
+    best = int(np.argmax([r.rewards.sum() for r in loop]))
+    assert match.demo_index == best
+    np.testing.assert_allclose(match.rewards, loop[best].rewards, atol=1e-8, rtol=0)
+    np.testing.assert_allclose(match.result.plan, loop[best].plan, atol=1e-10, rtol=0)
+    assert match.result.marginal_error == pytest.approx(loop[best].marginal_error, abs=1e-8)
+
+
+def test_batch_stops_each_problem_like_pot():
+    # One easy problem (converges and stops early) next to a hard one (runs all iterations).
+    rng = np.random.default_rng(9)
+    agent = rng.normal(size=(10, 3))
+    easy, hard = agent.copy(), rng.normal(size=(50, 3))
+    match = best_demo_rewards(agent, [easy, hard], reg=0.5, max_iter=1000)
+    for k, expert in enumerate((easy, hard)):
+        np.testing.assert_allclose(match.summed_rewards[k],
+                                   ot_rewards(agent, expert, reg=0.5, max_iter=1000).rewards.sum(), atol=1e-10)

@@ -1,0 +1,194 @@
+"""What our code costs, measured side by side in one run (ratios, not absolute times).
+
+    python benchmarks/cost.py            # about 4 minutes on 2 cores
+
+1. OT reward of one episode, T in {100, 150, 300, 500}, 1 and 5 demos of 100 states:
+   `best_demo_rewards` against a loop of `ot.sinkhorn` calls on the same cost matrices
+   (the public code's way): median time, ratio, largest reward difference.
+2. Env throughput: bare Meta-World drawer-open steps/s against the same env under
+   `KOIRewardWrapper` (end-of-episode OT included), alternating episodes.
+3. Training throughput: `KOIDDPG` (Q-filtered BC regulariser on) against SB3's `DDPG` with
+   the same network, n-step buffer, batch, update rate and wrapped env, each in its own
+   process (one torch thread), alternating; env steps/s and peak resident memory.
+
+Writes docs/results/cost.json and prints a table last.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def time_call(function: Any, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def reference_loop(agent: np.ndarray, experts: list[np.ndarray], weights: list[np.ndarray]) -> np.ndarray:
+    """The public code's way: one cost matrix and one `ot.sinkhorn` call per demo, keep the best."""
+    import ot
+
+    from koi_sb3.rewards import cosine_cost
+
+    steps = len(agent)
+    summed = []
+    for expert, nu in zip(experts, weights, strict=True):
+        cost = cosine_cost(agent, expert)
+        plan = ot.sinkhorn(np.full(steps, 1 / steps), nu, cost, 0.01, numItermax=100, stopThr=1e-9, warn=False)
+        summed.append(-(plan * cost).sum(axis=1))
+    return summed[int(np.argmax([s.sum() for s in summed]))]
+
+
+def ours(agent: np.ndarray, experts: list[np.ndarray], weights: list[np.ndarray]) -> np.ndarray:
+    from koi_sb3.rewards import best_demo_rewards
+
+    return best_demo_rewards(agent, experts, weights).rewards
+
+
+def bench_ot() -> list[dict[str, Any]]:
+    from koi_sb3.keystates import koi_weights
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for steps in (100, 150, 300, 500):
+        for num_demos in (1, 5):
+            agent = rng.normal(size=(steps, 39))
+            experts = [agent[rng.integers(0, steps, 100)] + rng.normal(scale=0.3, size=(100, 39))
+                       for _ in range(num_demos)]
+            weights = [koi_weights(100, (40, 99), (20, 70)) for _ in range(num_demos)]
+            reference_call = partial(reference_loop, agent, experts, weights)
+            our_call = partial(ours, agent, experts, weights)
+            difference = float(np.abs(reference_call() - our_call()).max())
+            reference_time, our_time = 0.0, 0.0
+            for _ in range(3):  # alternate so that both see the same machine load
+                reference_time += time_call(reference_call, 10)
+                our_time += time_call(our_call, 10)
+            rows.append({"T": steps, "demos": num_demos, "loop_ms": reference_time / 3 * 1e3,
+                         "ours_ms": our_time / 3 * 1e3, "speedup": reference_time / our_time,
+                         "max_reward_difference": difference})
+    return rows
+
+
+def bench_wrapper(episodes: int = 6) -> dict[str, Any]:
+    from koi_sb3.features import Standardizer
+    from koi_sb3.keystates import InfoFlagSemantic, compute_key_states
+    from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
+    from koi_sb3.wrapper import KOIRewardWrapper
+
+    demo = record_expert_demo("drawer-open-v3", render=False)
+    assert demo is not None
+    keys = compute_key_states(demo, InfoFlagSemantic(("near_object", "success")), motion="state")
+    bare = make_metaworld_env("drawer-open-v3", max_steps=150)
+    wrapped = KOIRewardWrapper(make_metaworld_env("drawer-open-v3", max_steps=150), [demo], [keys.weights],
+                               featurizer=Standardizer.fit([demo.observations]))
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(150, 4))
+
+    def episode(env: Any) -> float:
+        env.reset()
+        start = time.perf_counter()
+        for action in actions:
+            env.step(action)
+        return time.perf_counter() - start
+
+    bare_times, wrapped_times = [], []
+    for _ in range(episodes):
+        bare_times.append(episode(bare))
+        wrapped_times.append(episode(wrapped))
+    bare_rate, wrapped_rate = 150 / np.median(bare_times), 150 / np.median(wrapped_times)
+    return {"bare_steps_per_s": bare_rate, "wrapped_steps_per_s": wrapped_rate,
+            "overhead": bare_rate / wrapped_rate - 1.0}
+
+
+TRAIN_SNIPPET = """
+import os, resource, sys, time, json
+os.environ.setdefault("MUJOCO_GL", "egl")
+import torch; torch.set_num_threads(1)
+from stable_baselines3 import DDPG
+from stable_baselines3.common.noise import NormalActionNoise
+import numpy as np
+from koi_sb3 import KOIDDPG, KOIRewardWrapper, Standardizer
+from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
+algorithm, steps = sys.argv[1], int(sys.argv[2])
+demo = record_expert_demo("drawer-open-v3", render=False)
+env = KOIRewardWrapper(make_metaworld_env("drawer-open-v3", max_steps=150), [demo],
+                       featurizer=Standardizer.fit([demo.observations]))
+common = dict(learning_rate=1e-4, buffer_size=150_000, learning_starts=500, batch_size=256, tau=0.01,
+              gamma=0.99, train_freq=2, seed=0, policy_kwargs={"net_arch": [256, 256], "n_critics": 2})
+if algorithm == "ddpg":
+    model = DDPG("MlpPolicy", env, n_steps=3, action_noise=NormalActionNoise(np.zeros(4), 0.1 * np.ones(4)),
+                 **common)
+else:
+    model = KOIDDPG("MlpPolicy", env, demos=[demo], n_steps=3, bc_weight_mode="qfilter", **common)
+    model.pretrain_bc(steps=10)
+model.learn(500)  # warm-up: fill the buffer past learning_starts
+start = time.perf_counter()
+model.learn(steps, reset_num_timesteps=False)
+elapsed = time.perf_counter() - start
+print(json.dumps({"steps_per_s": steps / elapsed,
+                  "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def bench_training(steps: int = 3000, repeats: int = 2) -> dict[str, Any]:
+    results: dict[str, list[dict[str, float]]] = {"ddpg": [], "koiddpg": []}
+    for _ in range(repeats):
+        for algorithm in ("ddpg", "koiddpg"):
+            output = subprocess.run([sys.executable, "-c", TRAIN_SNIPPET, algorithm, str(steps)], check=True,
+                                    capture_output=True, text=True, cwd=REPO).stdout
+            results[algorithm].append(json.loads(output.strip().splitlines()[-1]))
+    summary = {name: {"steps_per_s": float(np.median([r["steps_per_s"] for r in runs])),
+                      "peak_rss_mib": float(max(r["peak_rss_mib"] for r in runs))} for name, runs in results.items()}
+    summary["wall_time_ratio"] = summary["ddpg"]["steps_per_s"] / summary["koiddpg"]["steps_per_s"]
+    return summary
+
+
+def main() -> None:
+    start = time.time()
+    ot_rows = bench_ot()
+    wrapper = bench_wrapper()
+    training = bench_training()
+    payload = {
+        "command": "python benchmarks/cost.py",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
+        "date": time.strftime("%Y-%m-%d"), "wall_seconds": round(time.time() - start),
+        "ot": ot_rows, "wrapper": wrapper, "training": training,
+        "peak_rss_of_this_process_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    out = REPO / "docs" / "results" / "cost.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(payload, indent=1) + "\n")
+
+    print(f"\n{'T':>4} {'demos':>5} {'loop ms':>8} {'ours ms':>8} {'speedup':>7} {'max |dr|':>9}")
+    for row in ot_rows:
+        print(f"{row['T']:>4} {row['demos']:>5} {row['loop_ms']:8.2f} {row['ours_ms']:8.2f} {row['speedup']:7.2f} "
+              f"{row['max_reward_difference']:9.1e}")
+    print(f"\nenv steps/s: bare {wrapper['bare_steps_per_s']:.0f}, wrapped {wrapper['wrapped_steps_per_s']:.0f}, "
+          f"overhead {wrapper['overhead']:.1%}")
+    print(f"training env steps/s: DDPG {training['ddpg']['steps_per_s']:.1f}, "
+          f"KOIDDPG {training['koiddpg']['steps_per_s']:.1f}, wall-time ratio {training['wall_time_ratio']:.2f}; "
+          f"peak RSS DDPG {training['ddpg']['peak_rss_mib']:.0f} MiB, "
+          f"KOIDDPG {training['koiddpg']['peak_rss_mib']:.0f} MiB")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
