@@ -55,7 +55,7 @@ def friendly_errors(command: F) -> F:
         except (ValueError, KeyError, FileNotFoundError, FileExistsError) as error:
             errors.print(f"[red]error:[/red] {error}")
             raise typer.Exit(2) from error
-        except (RuntimeError, OSError) as error:
+        except (RuntimeError, OSError) as error:  # includes VLMError
             errors.print(f"[red]error:[/red] {error}")
             raise typer.Exit(1) from error
     return wrapper  # type: ignore[return-value]
@@ -72,6 +72,10 @@ def parse_ints(text: str | None, name: str) -> tuple[int, ...]:
 
 def parse_names(text: str | None) -> tuple[str, ...]:
     return tuple(part.strip() for part in text.split(",") if part.strip()) if text else ()
+
+
+def parse_subgoals(text: str | None) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(";") if part.strip()) if text else ()
 
 
 def parse_setting(text: str) -> tuple[str, Any]:
@@ -124,6 +128,11 @@ def keystates(
     = None,
     every: Annotated[int, typer.Option(help="Spacing for --semantic uniform.")] = 10,
     marginal: Annotated[str, typer.Option(help=HELP["marginal"])] = "public-code",
+    model: Annotated[str | None, typer.Option(help=HELP["vlm_model"])] = None,
+    base_url: Annotated[str | None, typer.Option(help=HELP["vlm_base_url"])] = None,
+    api_key: Annotated[str | None, typer.Option(help="API key for --semantic vlm (never saved or printed).")]
+    = None,
+    subgoals: Annotated[str | None, typer.Option(help="Semicolon-separated subgoals for --semantic vlm.")] = None,
 ) -> None:
     """Compute key states and the KOI marginal; save JSON, a contact sheet and a marginal plot beside DEMO."""
     from koi_sb3.demos import load_demos
@@ -132,8 +141,9 @@ def keystates(
     from koi_sb3.plots import plot_key_states
 
     demos = load_demos(demo)
+    vlm = {"model": model, "base_url": base_url, "api_key": api_key, "subgoals": parse_subgoals(subgoals)}
     source = make_semantic_source(semantic, task, indices=parse_ints(indices, "--indices"),
-                                  flags=parse_names(flags), every=every)
+                                  flags=parse_names(flags), every=every, vlm=vlm)
     keys = [compute_key_states(d, source, motion, marginal) for d in demos]  # type: ignore[arg-type]
     json_path = key_states_path(demo)
     save_key_states(json_path, keys)
@@ -162,6 +172,9 @@ def train(
     flags: Annotated[str | None, typer.Option(help=HELP["semantic_flags"])] = None,
     motion: Annotated[str | None, typer.Option(help=HELP["motion"])] = None,
     marginal: Annotated[str, typer.Option(help=HELP["marginal"])] = "public-code",
+    model: Annotated[str | None, typer.Option(help=HELP["vlm_model"])] = None,
+    base_url: Annotated[str | None, typer.Option(help=HELP["vlm_base_url"])] = None,
+    subgoals: Annotated[str | None, typer.Option(help="Semicolon-separated subgoals for --semantic vlm.")] = None,
     bc_steps: Annotated[int, typer.Option(help=HELP["bc_steps"])] = 2000,
     bc_weight_mode: Annotated[str, typer.Option(help=HELP["bc_weight_mode"])] = "linear",
     eval_every: Annotated[int, typer.Option(help=HELP["eval_every"])] = 2000,
@@ -182,7 +195,8 @@ def train(
     config = TrainConfig(
         task=task, method=method, steps=steps, seed=seed, demos=str(demos) if demos else None, semantic=semantic,
         semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags), motion=motion,
-        marginal=marginal, bc_steps=bc_steps, bc_weight_mode=bc_weight_mode, eval_every=eval_every,
+        marginal=marginal, vlm_model=model, vlm_base_url=base_url, vlm_subgoals=parse_subgoals(subgoals),
+        bc_steps=bc_steps, bc_weight_mode=bc_weight_mode, eval_every=eval_every,
         eval_episodes=eval_episodes, net_arch=(1024, 1024) if paper_network else (256, 256),
     )
     overrides = dict(parse_setting(s) for s in setting or [])

@@ -16,7 +16,7 @@ from typing import Any
 
 __all__ = ["METHODS", "SEMANTIC_SOURCES", "TASK_FLAGS", "TrainConfig", "config_from_json"]
 
-SEMANTIC_SOURCES: tuple[str, ...] = ("info", "manual", "uniform", "uvd")
+SEMANTIC_SOURCES: tuple[str, ...] = ("info", "manual", "uniform", "uvd", "vlm")
 
 # Method -> (semantic source, motion source). "task" means the configured semantic source.
 METHODS: dict[str, tuple[str | None, str]] = {
@@ -63,13 +63,21 @@ class TrainConfig:
     num_demos: int = 1
     """Demonstrations to collect when `demos` is None (the paper: 1)."""
     semantic: str = "info"
-    """Semantic key-state source for koi / koi-no-mcm: info | manual | uniform | uvd."""
+    """Semantic key-state source for koi / koi-no-mcm: info | manual | uniform | uvd | vlm."""
     semantic_indices: tuple[int, ...] = ()
     """0-based key states for semantic=manual (the last one is the goal)."""
     semantic_flags: tuple[str, ...] = ()
     """Info flags for semantic=info; the task's preset (TASK_FLAGS) when empty."""
     semantic_every: int = 10
     """Spacing of uniform key states (the ablations' 10)."""
+    vlm_model: str | None = None
+    """Model name for semantic=vlm (an OpenAI-compatible Chat Completions endpoint with images)."""
+    vlm_base_url: str | None = None
+    """Endpoint base URL for semantic=vlm; the hosted OpenAI API when None. The key comes from OPENAI_API_KEY."""
+    vlm_subgoals: tuple[str, ...] = ()
+    """Subgoals for semantic=vlm (skips the decomposition stage); asked from the model when empty."""
+    vlm_cache_dir: str | None = None
+    """Cache of VLM requests and answers; ~/.cache/koi-sb3/vlm when None."""
     motion: str | None = None
     """Override of the method's motion source: flow | uniform | state | none."""
     marginal: str = "public-code"
@@ -136,6 +144,9 @@ class TrainConfig:
             raise ValueError(f"unknown features {self.features!r}; choose standardized or raw")
         if self.marginal not in ("public-code", "paper"):
             raise ValueError(f"unknown marginal preset {self.marginal!r}; choose public-code or paper")
+        if self.semantic == "vlm" and not self.vlm_model and self.method in ("koi", "koi-no-mcm"):
+            raise ValueError("semantic=vlm needs a model: set vlm_model (--model) and, for a local server, "
+                             "vlm_base_url (--base-url); the API key comes from OPENAI_API_KEY")
         if self.semantic == "manual" and not self.semantic_indices and self.method in ("koi", "koi-no-mcm"):
             raise ValueError("semantic=manual needs semantic_indices (0-based, one per subgoal)")
         for name in ("steps", "bc_steps", "eval_every", "eval_episodes", "checkpoint_every", "num_demos",

@@ -100,8 +100,11 @@ def collect_demos(task: str, episodes: int, out: str | os.PathLike[str], *, task
 # ---- key states -----------------------------------------------------------------------------------
 
 def make_semantic_source(name: str, task: str, *, indices: Sequence[int] = (), flags: Sequence[str] = (),
-                         every: int = 10) -> SemanticSource:
-    """Build a semantic key-state source by name: info | manual | uniform | uvd."""
+                         every: int = 10, vlm: dict[str, Any] | None = None) -> SemanticSource:
+    """Build a semantic key-state source by name: info | manual | uniform | uvd | vlm.
+
+    ``vlm`` holds ``model``, ``base_url``, ``subgoals``, ``cache_dir`` and ``api_key`` (used, never saved).
+    """
     if name == "info":
         return InfoFlagSemantic(tuple(flags) or TASK_FLAGS.get(task, ("success",)))
     if name == "manual":
@@ -110,7 +113,18 @@ def make_semantic_source(name: str, task: str, *, indices: Sequence[int] = (), f
         return UniformSemantic(every)
     if name == "uvd":
         return UVDSemantic()
-    raise ValueError(f"unknown semantic source {name!r}; choose info, manual, uniform or uvd")
+    if name == "vlm":
+        from koi_sb3.vlm import VLMSemantic, VLMSettings
+
+        options = dict(vlm or {})
+        if not options.get("model"):
+            raise ValueError("--semantic vlm needs --model (and --base-url for a local server); the API key "
+                             "comes from OPENAI_API_KEY or --api-key")
+        settings = VLMSettings(model=options["model"], base_url=options.get("base_url"),
+                               cache_dir=options.get("cache_dir"))
+        return VLMSemantic(settings, task.removesuffix("-v3").replace("-", " "),
+                           subgoals=tuple(options.get("subgoals") or ()), api_key=options.get("api_key"))
+    raise ValueError(f"unknown semantic source {name!r}; choose info, manual, uniform, uvd or vlm")
 
 
 def key_states_for(config: TrainConfig, demos: Sequence[Demonstration]) -> list[KeyStates]:
@@ -118,7 +132,9 @@ def key_states_for(config: TrainConfig, demos: Sequence[Demonstration]) -> list[
     semantic_name, motion = config.key_state_recipe()
     source = None if semantic_name is None else make_semantic_source(
         semantic_name, config.task, indices=config.semantic_indices, flags=config.semantic_flags,
-        every=config.semantic_every)
+        every=config.semantic_every,
+        vlm={"model": config.vlm_model, "base_url": config.vlm_base_url, "subgoals": config.vlm_subgoals,
+             "cache_dir": config.vlm_cache_dir})
     return [compute_key_states(demo, source, motion, config.marginal) for demo in demos]  # type: ignore[arg-type]
 
 
