@@ -103,7 +103,13 @@ def main() -> None:
     parser.add_argument("--variant", default="", help="label suffix for runs with --set overrides")
     parser.add_argument("--root", type=Path, default=REPO / "runs" / "bench")
     parser.add_argument("--name", default="sample_efficiency", help="results file name in docs/")
+    parser.add_argument("--aggregate", nargs="+", type=Path, metavar="RUN_DIR",
+                        help="only summarise these finished run directories (grouped by their LABEL folder)")
     args = parser.parse_args()
+    if args.aggregate:
+        steps = max(int(json.loads((d / "config.json").read_text())["steps"]) for d in args.aggregate)
+        report(args.aggregate, steps, args.name, {}, 0.0)
+        return
 
     overrides = dict((key, parse_value(value)) for key, _, value in (s.partition("=") for s in args.settings))
     jobs = []
@@ -120,14 +126,15 @@ def main() -> None:
         futures = [pool.submit(run_one, job) for job in jobs]
         for future in as_completed(futures):
             print(f"[{time.time() - start:6.0f}s] finished {future.result()}", flush=True)
-    wall = time.time() - start
+    report([Path(job["run_dir"]) for job in jobs], args.steps, args.name, overrides, time.time() - start)
 
+
+def report(run_dirs: list[Path], steps: int, name: str, overrides: dict[str, Any], wall: float) -> None:
     from koi_sb3.plots import plot_learning_curves
 
-    run_dirs = [Path(job["run_dir"]) for job in jobs]
-    report_steps = sorted({args.steps // 4, args.steps // 2, 3 * args.steps // 4, args.steps})
+    report_steps = sorted({steps // 4, steps // 2, 3 * steps // 4, steps})
     results = summarise(run_dirs, report_steps)
-    figure = REPO / "docs" / "figures" / f"{args.name}.png"
+    figure = REPO / "docs" / "figures" / f"{name}.png"
     plot_learning_curves(run_dirs, figure, figure.with_suffix(".csv"), label_of=lambda d, c: d.parent.name)
     payload = {
         "command": "python " + " ".join(sys.argv), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
@@ -135,7 +142,7 @@ def main() -> None:
                                                                                      overrides.items()},
         "results": results,
     }
-    out = REPO / "docs" / "results" / f"{args.name}.json"
+    out = REPO / "docs" / "results" / f"{name}.json"
     out.write_text(json.dumps(payload, indent=1) + "\n")
 
     print(f"\n{'task':24s} {'method':22s} " + " ".join(f"@{s:>6d}" for s in report_steps)

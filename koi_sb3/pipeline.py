@@ -166,13 +166,15 @@ def evaluate_success(model: Any, env: Any, episodes: int) -> EvaluationResult:
     return EvaluationResult(float(np.mean(successes)), float(np.mean(returns)), tuple(successes), tuple(returns))
 
 
-class PeriodicEvaluation(BaseCallback):
-    """Evaluates every ``every`` env steps; appends to evaluations.csv and logs ``eval/success_rate``."""
+class _AtMultiplesOf(BaseCallback):
+    """Calls ``fire()`` at every multiple of ``every`` env steps, also in a resumed run.
 
-    def __init__(self, env: Any, every: int, episodes: int, csv_path: Path, on_result: Any = None) -> None:
+    (SB3's ``EveryNTimesteps`` counts from 0 at construction, so it would fire at once on resume.)
+    """
+
+    def __init__(self, every: int) -> None:
         super().__init__()
-        self.env, self.every, self.episodes, self.csv_path = env, every, episodes, csv_path
-        self.on_result = on_result
+        self.every = every
         self.next_at = every
 
     def _init_callback(self) -> None:
@@ -181,8 +183,22 @@ class PeriodicEvaluation(BaseCallback):
     def _on_step(self) -> bool:
         if self.num_timesteps >= self.next_at:
             self.next_at += self.every
-            record_evaluation(self.model, self.env, self.episodes, self.num_timesteps, self.csv_path, self.on_result)
+            self.fire()
         return True
+
+    def fire(self) -> None:
+        raise NotImplementedError
+
+
+class PeriodicEvaluation(_AtMultiplesOf):
+    """Evaluates every ``every`` env steps; appends to evaluations.csv and logs ``eval/success_rate``."""
+
+    def __init__(self, env: Any, every: int, episodes: int, csv_path: Path, on_result: Any = None) -> None:
+        super().__init__(every)
+        self.env, self.episodes, self.csv_path, self.on_result = env, episodes, csv_path, on_result
+
+    def fire(self) -> None:
+        record_evaluation(self.model, self.env, self.episodes, self.num_timesteps, self.csv_path, self.on_result)
 
 
 def record_evaluation(model: Any, env: Any, episodes: int, step: int, csv_path: Path,
@@ -202,23 +218,16 @@ def record_evaluation(model: Any, env: Any, episodes: int, step: int, csv_path: 
     return result
 
 
-class Checkpointer(BaseCallback):
+class Checkpointer(_AtMultiplesOf):
     """Saves model, replay buffer and reward scale every ``every`` steps (atomically)."""
 
     def __init__(self, run_dir: Path, every: int, wrapper: KOIRewardWrapper) -> None:
-        super().__init__()
-        self.run_dir, self.every, self.wrapper = run_dir, every, wrapper
-        self.next_at = every
+        super().__init__(every)
+        self.run_dir, self.wrapper = run_dir, wrapper
 
-    def _init_callback(self) -> None:
-        self.next_at = (self.model.num_timesteps // self.every + 1) * self.every
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps >= self.next_at:
-            self.next_at += self.every
-            assert isinstance(self.model, KOIDDPG)
-            save_checkpoint(self.model, self.run_dir, self.wrapper)
-        return True
+    def fire(self) -> None:
+        assert isinstance(self.model, KOIDDPG)
+        save_checkpoint(self.model, self.run_dir, self.wrapper)
 
 
 def save_checkpoint(model: KOIDDPG, run_dir: Path, wrapper: KOIRewardWrapper) -> Path:
