@@ -1,13 +1,14 @@
 """What our code costs, measured side by side in one run (ratios, not absolute times).
 
-    python benchmarks/cost.py            # about 4 minutes on 2 cores
+    python benchmarks/cost.py            # about 5 minutes on 2 cores
 
 1. OT reward of one episode, T in {100, 150, 300, 500}, 1 and 5 demos of 100 states:
    `best_demo_rewards` against a loop of `ot.sinkhorn` calls on the same cost matrices
    (the public code's way): median time, ratio, largest reward difference.
 2. Env throughput: bare Meta-World drawer-open steps/s against the same env under
    `KOIRewardWrapper` (end-of-episode OT included), alternating episodes.
-3. Training throughput: `KOIDDPG` (Q-filtered BC regulariser on) against SB3's `DDPG` with
+   The same with an 84x84 render per step (what a pixel pipeline pays).
+3. Training throughput: `KOIDDPG` (Q-filtered BC regulariser on, and off) against SB3's `DDPG` with
    the same network, n-step buffer, batch, update rate and wrapped env, each in its own
    process (one torch thread), alternating; env steps/s and peak resident memory.
 
@@ -87,7 +88,8 @@ def bench_ot() -> list[dict[str, Any]]:
     return rows
 
 
-def bench_wrapper(episodes: int = 6) -> dict[str, Any]:
+def bench_wrapper(episodes: int = 6, render: bool = False) -> dict[str, Any]:
+    """Steps/s of the bare env and of the wrapped one, alternating episodes of the same actions."""
     from koi_sb3.features import Standardizer
     from koi_sb3.keystates import InfoFlagSemantic, compute_key_states
     from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
@@ -96,9 +98,9 @@ def bench_wrapper(episodes: int = 6) -> dict[str, Any]:
     demo = record_expert_demo("drawer-open-v3", render=False)
     assert demo is not None
     keys = compute_key_states(demo, InfoFlagSemantic(("near_object", "success")), motion="state")
-    bare = make_metaworld_env("drawer-open-v3", max_steps=150)
-    wrapped = KOIRewardWrapper(make_metaworld_env("drawer-open-v3", max_steps=150), [demo], [keys.weights],
-                               featurizer=Standardizer.fit([demo.observations]))
+    bare = make_metaworld_env("drawer-open-v3", max_steps=150, render=render)
+    wrapped = KOIRewardWrapper(make_metaworld_env("drawer-open-v3", max_steps=150, render=render), [demo],
+                               [keys.weights], featurizer=Standardizer.fit([demo.observations]))
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(150, 4))
 
@@ -107,6 +109,8 @@ def bench_wrapper(episodes: int = 6) -> dict[str, Any]:
         start = time.perf_counter()
         for action in actions:
             env.step(action)
+            if render:
+                env.render()
         return time.perf_counter() - start
 
     bare_times, wrapped_times = [], []
@@ -114,7 +118,7 @@ def bench_wrapper(episodes: int = 6) -> dict[str, Any]:
         bare_times.append(episode(bare))
         wrapped_times.append(episode(wrapped))
     bare_rate, wrapped_rate = 150 / np.median(bare_times), 150 / np.median(wrapped_times)
-    return {"bare_steps_per_s": bare_rate, "wrapped_steps_per_s": wrapped_rate,
+    return {"render": render, "bare_steps_per_s": bare_rate, "wrapped_steps_per_s": wrapped_rate,
             "overhead": bare_rate / wrapped_rate - 1.0}
 
 
@@ -136,9 +140,11 @@ common = dict(learning_rate=1e-4, buffer_size=150_000, learning_starts=500, batc
 if algorithm == "ddpg":
     model = DDPG("MlpPolicy", env, n_steps=3, action_noise=NormalActionNoise(np.zeros(4), 0.1 * np.ones(4)),
                  **common)
-else:
+elif algorithm == "koiddpg":
     model = KOIDDPG("MlpPolicy", env, demos=[demo], n_steps=3, bc_weight_mode="qfilter", **common)
     model.pretrain_bc(steps=10)
+else:  # the episode-aware buffer alone: regulariser off, DDPG's a = pi(s) in the actor loss
+    model = KOIDDPG("MlpPolicy", env, demos=[demo], n_steps=3, bc_weight_mode="off", actor_noise_std=0.0, **common)
 model.learn(500)  # warm-up: fill the buffer past learning_starts
 start = time.perf_counter()
 model.learn(steps, reset_num_timesteps=False)
@@ -149,15 +155,17 @@ print(json.dumps({"steps_per_s": steps / elapsed,
 
 
 def bench_training(steps: int = 3000, repeats: int = 2) -> dict[str, Any]:
-    results: dict[str, list[dict[str, float]]] = {"ddpg": [], "koiddpg": []}
+    results: dict[str, list[dict[str, float]]] = {"ddpg": [], "koiddpg": [], "koiddpg_regulariser_off": []}
     for _ in range(repeats):
-        for algorithm in ("ddpg", "koiddpg"):
+        for algorithm in results:
             output = subprocess.run([sys.executable, "-c", TRAIN_SNIPPET, algorithm, str(steps)], check=True,
                                     capture_output=True, text=True, cwd=REPO).stdout
             results[algorithm].append(json.loads(output.strip().splitlines()[-1]))
     summary = {name: {"steps_per_s": float(np.median([r["steps_per_s"] for r in runs])),
                       "peak_rss_mib": float(max(r["peak_rss_mib"] for r in runs))} for name, runs in results.items()}
     summary["wall_time_ratio"] = summary["ddpg"]["steps_per_s"] / summary["koiddpg"]["steps_per_s"]
+    summary["wall_time_ratio_regulariser_off"] = (summary["ddpg"]["steps_per_s"]
+                                                  / summary["koiddpg_regulariser_off"]["steps_per_s"])
     return summary
 
 
@@ -165,12 +173,13 @@ def main() -> None:
     start = time.time()
     ot_rows = bench_ot()
     wrapper = bench_wrapper()
+    wrapper_rendering = bench_wrapper(episodes=4, render=True)
     training = bench_training()
     payload = {
         "command": "python benchmarks/cost.py",
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
         "date": time.strftime("%Y-%m-%d"), "wall_seconds": round(time.time() - start),
-        "ot": ot_rows, "wrapper": wrapper, "training": training,
+        "ot": ot_rows, "wrapper": wrapper, "wrapper_rendering": wrapper_rendering, "training": training,
         "peak_rss_of_this_process_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     out = REPO / "docs" / "results" / "cost.json"
@@ -181,10 +190,12 @@ def main() -> None:
     for row in ot_rows:
         print(f"{row['T']:>4} {row['demos']:>5} {row['loop_ms']:8.2f} {row['ours_ms']:8.2f} {row['speedup']:7.2f} "
               f"{row['max_reward_difference']:9.1e}")
-    print(f"\nenv steps/s: bare {wrapper['bare_steps_per_s']:.0f}, wrapped {wrapper['wrapped_steps_per_s']:.0f}, "
-          f"overhead {wrapper['overhead']:.1%}")
+    for row in (wrapper, wrapper_rendering):
+        print(f"env steps/s{' (rendering 84x84)' if row['render'] else ''}: bare {row['bare_steps_per_s']:.0f}, "
+              f"wrapped {row['wrapped_steps_per_s']:.0f}, overhead {row['overhead']:.1%}")
     print(f"training env steps/s: DDPG {training['ddpg']['steps_per_s']:.1f}, "
-          f"KOIDDPG {training['koiddpg']['steps_per_s']:.1f}, wall-time ratio {training['wall_time_ratio']:.2f}; "
+          f"KOIDDPG {training['koiddpg']['steps_per_s']:.1f}, wall-time ratio {training['wall_time_ratio']:.2f} "
+          f"(regulariser off: {training['wall_time_ratio_regulariser_off']:.2f}); "
           f"peak RSS DDPG {training['ddpg']['peak_rss_mib']:.0f} MiB, "
           f"KOIDDPG {training['koiddpg']['peak_rss_mib']:.0f} MiB")
     print(f"wrote {out}")
