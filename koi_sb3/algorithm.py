@@ -337,8 +337,9 @@ class KOIDDPG(DDPG):
             critic_loss.backward()
             self.critic.optimizer.step()
 
-            actor_warm = self.num_timesteps > self.learning_starts + self.critic_warmup_steps
-            if actor_warm and self._n_updates % self.policy_delay == 0:
+            if self._n_updates % self.policy_delay != 0:
+                continue
+            if self.num_timesteps > self.learning_starts + self.critic_warmup_steps:
                 # The critic's weights get no gradient from the actor loss (SB3 computes and then
                 # discards it); freezing them skips that part of the backward pass.
                 self.critic.requires_grad_(False)
@@ -349,16 +350,17 @@ class KOIDDPG(DDPG):
                 actor_loss.backward()
                 self.critic.requires_grad_(True)
                 self.actor.optimizer.step()
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-                polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
-                polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
-                polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
+            # Targets track the networks during a critic warm-up too (the actor's is unchanged then).
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+            polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+            polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
+            polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/critic_loss", np.mean(critic_losses))
         if actor_losses:
             self.logger.record("train/actor_loss", np.mean(actor_losses))
-            for key in stats_log[0]:
+            for key in sorted({key for stats in stats_log for key in stats}):
                 self.logger.record(f"train/{key}", np.mean([s[key] for s in stats_log if key in s]))
 
     # ---- rollouts ---------------------------------------------------------------------------------

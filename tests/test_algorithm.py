@@ -191,6 +191,9 @@ def test_critic_warmup_leaves_the_actor_alone(cartpole_demo):
                     **SMALL)
     actor_before = [p.clone() for p in model.actor.parameters()]
     critic_before = [p.clone() for p in model.critic.parameters()]
+    target_before = [p.clone() for p in model.critic_target.parameters()]
     model.learn(300)
     assert all(th.equal(a, b) for a, b in zip(actor_before, model.actor.parameters(), strict=True))
     assert not all(th.equal(a, b) for a, b in zip(critic_before, model.critic.parameters(), strict=True))
+    # the critic's target follows the critic during the warm-up (otherwise it bootstraps from noise)
+    assert not all(th.equal(a, b) for a, b in zip(target_before, model.critic_target.parameters(), strict=True))
