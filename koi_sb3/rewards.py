@@ -195,6 +195,7 @@ def sinkhorn_batch(
     reg: float = 0.01,
     max_iter: int = 100,
     stop_threshold: float = 1e-9,
+    widths: Sequence[int] | None = None,
 ) -> np.ndarray:
     """D entropic OT problems that share the agent side, solved together.
 
@@ -208,6 +209,8 @@ def sinkhorn_batch(
         agent_weights: ``(T,)``, summing to 1.
         expert_weights: ``(D, N)``, each row summing to 1 (zeros on padded columns).
         cost: ``(D, T, N)``.
+        widths: the real number of columns of each problem (``N`` for all when None);
+            POT starts ``v`` at ``1 / width``, which matters if the first iteration fails.
 
     Returns:
         ``(D, T, N)`` plans.
@@ -224,39 +227,44 @@ def sinkhorn_batch(
     problems, steps, width = cost.shape
     # Kernels of a chunk stay in the CPU cache across iterations, as a single POT call's does.
     chunk = max(1, _CACHE_BYTES // (steps * width * 8))
-    plans = [_sinkhorn_chunk(agent_weights, expert_weights[i: i + chunk], cost[i: i + chunk], reg, max_iter,
-                             stop_threshold) for i in range(0, problems, chunk)]
+    columns = np.arange(width)[None, :]
+    sizes = np.full(problems, width) if widths is None else np.asarray(widths)
+    v_start = np.where(columns < sizes[:, None], 1.0 / sizes[:, None], 0.0)
+    plans = [_sinkhorn_chunk(agent_weights, expert_weights[i: i + chunk], cost[i: i + chunk], v_start[i: i + chunk],
+                             reg, max_iter, stop_threshold) for i in range(0, problems, chunk)]
     return np.concatenate(plans, axis=0)
 
 
 _CACHE_BYTES = 1024 * 1024
 
 
-def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, cost: np.ndarray, reg: float,
-                    max_iter: int, stop_threshold: float) -> np.ndarray:
+def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, cost: np.ndarray, v_start: np.ndarray,
+                    reg: float, max_iter: int, stop_threshold: float) -> np.ndarray:
     kernel = np.exp(cost / -reg)  # (D, T, N)
     problems, steps, _ = cost.shape
     a = agent_weights[None, :]
     u_out = np.full((problems, steps), 1.0 / steps)
-    v_out = np.zeros_like(expert_weights)
+    v_out = v_start.copy()
     # Working copies hold the problems still iterating; a problem leaves them when it stops.
     active = np.arange(problems)
     u, v, b, k = u_out.copy(), v_out.copy(), expert_weights, kernel
-    for iteration in range(max_iter):
-        v_next = b / np.matmul(u[:, None, :], k)[:, 0, :]
-        u_next = a / np.matmul(k, v_next[:, :, None])[:, :, 0]
-        finished = None
-        # A zero in K^T u shows up as inf or NaN in v, so one finiteness check covers POT's three.
-        if not np.isfinite(u_next.sum() + v_next.sum()):
-            # Like POT: on numerical trouble keep the previous iterate and stop that problem.
-            broken = ~(np.isfinite(u_next).all(axis=1) & np.isfinite(v_next).all(axis=1))
-            u_next[broken], v_next[broken] = u[broken], v[broken]
-            finished = broken
-        u, v = u_next, v_next
-        if iteration % 10 == 0:
+    iteration = 0
+    while iteration < max_iter:
+        # Iterate up to POT's next error check without per-iteration checks; on a non-finite
+        # value, replay this block from its start one checked iteration at a time (below).
+        block_end = min(max_iter, (iteration // 10 + 1) * 10 + 1 if iteration % 10 else iteration + 1)
+        u_start, v_start = u, v
+        for _ in range(iteration, block_end):
+            v = b / np.matmul(u[:, None, :], k)[:, 0, :]
+            u = a / np.matmul(k, v[:, :, None])[:, :, 0]
+        finished = np.zeros(len(active), dtype=bool)
+        if not np.isfinite(u.sum() + v.sum()):
+            u, v, finished = _replay_with_checks(u_start, v_start, a, b, k, iteration, block_end)
+        iteration = block_end
+        if (iteration - 1) % 10 == 0:  # POT checks the error after iterations 0, 10, 20, ...
             converged = np.linalg.norm(v * np.matmul(u[:, None, :], k)[:, 0, :] - b, axis=1) < stop_threshold
-            finished = converged if finished is None else finished | converged
-        if finished is not None and finished.any():
+            finished |= converged
+        if finished.any():
             u_out[active[finished]], v_out[active[finished]] = u[finished], v[finished]
             keep = ~finished
             active, u, v, b, k = active[keep], u[keep], v[keep], b[keep], k[keep]
@@ -264,6 +272,22 @@ def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, cost:
                 break
     u_out[active], v_out[active] = u, v
     return u_out[:, :, None] * kernel * v_out[:, None, :]
+
+
+def _replay_with_checks(u: np.ndarray, v: np.ndarray, a: np.ndarray, b: np.ndarray, k: np.ndarray, start: int,
+                        end: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """POT's per-iteration check: a problem whose update is not finite keeps its previous iterate and stops."""
+    stopped = np.zeros(len(u), dtype=bool)
+    for _ in range(start, end):
+        kernel_t_u = np.matmul(u[:, None, :], k)[:, 0, :]
+        v_next = b / kernel_t_u
+        u_next = a / np.matmul(k, v_next[:, :, None])[:, :, 0]
+        broken = ~(np.isfinite(u_next).all(axis=1) & np.isfinite(v_next).all(axis=1)) | (kernel_t_u == 0).any(axis=1)
+        update = ~(stopped | broken)
+        u = np.where(update[:, None], u_next, u)
+        v = np.where(update[:, None], v_next, v)
+        stopped |= broken
+    return u, v, stopped
 
 
 def best_demo_rewards(
@@ -278,9 +302,9 @@ def best_demo_rewards(
     """OT rewards against several demonstrations; the demo with the highest summed reward wins.
 
     As in the public ROT and KOI code, one OT problem is solved per demonstration
-    and the rewards of the best-matching one are kept (no averaging). One demo goes
-    to ``ot.sinkhorn``; several are solved together by :func:`sinkhorn_batch`, which
-    gives the same plans.
+    and the rewards of the best-matching one are kept (no averaging). The problems are
+    solved by :func:`sinkhorn_batch`, which gives ``ot.sinkhorn``'s plans (tested to
+    1e-10) at less overhead per iteration.
 
     Args:
         agent: ``(T, d)`` agent features.
@@ -300,9 +324,6 @@ def best_demo_rewards(
     weights: Sequence[np.ndarray | None] = [None] * len(experts) if expert_weights is None else expert_weights
     if len(weights) != len(experts):
         raise ValueError(f"got {len(experts)} demonstrations but {len(weights)} expert weight arrays")
-    if len(experts) == 1:
-        result = ot_rewards(agent, experts[0], weights[0], reg=reg, max_iter=max_iter, stop_threshold=stop_threshold)
-        return DemoMatch(result.rewards, 0, result, np.array([result.rewards.sum()]))
     if reg <= 0 or max_iter < 1:
         raise ValueError(f"`reg` must be > 0 and `max_iter` >= 1, got {reg} and {max_iter}")
     costs = [cosine_cost(agent, expert) for expert in experts]
@@ -314,7 +335,8 @@ def best_demo_rewards(
     for k, (c, nu) in enumerate(zip(costs, nus, strict=True)):
         padded_cost[k, :, : c.shape[1]] = c
         padded_nu[k, : c.shape[1]] = nu
-    plans = sinkhorn_batch(np.full(steps, 1.0 / steps), padded_nu, padded_cost, reg, max_iter, stop_threshold)
+    plans = sinkhorn_batch(np.full(steps, 1.0 / steps), padded_nu, padded_cost, reg, max_iter, stop_threshold,
+                           widths=[c.shape[1] for c in costs])
     rewards = -(plans * padded_cost).sum(axis=2)
     summed = rewards.sum(axis=1)
     best = int(np.argmax(summed))

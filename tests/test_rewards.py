@@ -120,7 +120,7 @@ def test_reward_scaler_fixes_scale_after_first_episode():
         RewardScaler(fixed_scale=-1.0)
 
 
-@pytest.mark.parametrize("lengths", [(40, 40, 40, 40, 40), (30, 55, 41), (20, 21)])
+@pytest.mark.parametrize("lengths", [(40,), (40, 40, 40, 40, 40), (30, 55, 41), (20, 21)])
 def test_several_demos_match_a_loop_of_pot_calls(lengths):
     rng = np.random.default_rng(sum(lengths))
     agent = rng.normal(size=(60, 8))
@@ -145,3 +145,19 @@ def test_batch_stops_each_problem_like_pot():
     for k, expert in enumerate((easy, hard)):
         np.testing.assert_allclose(match.summed_rewards[k],
                                    ot_rewards(agent, expert, reg=0.5, max_iter=1000).rewards.sum(), atol=1e-10)
+
+
+@pytest.mark.parametrize("reg", [2e-3, 1e-4])
+def test_numerical_trouble_is_handled_like_pot(reg):
+    # Tiny regularisation: kernels underflow or scalings overflow, and POT falls back to the
+    # previous iterate; the batched solver must land on the same plans.
+    import warnings
+
+    rng = np.random.default_rng(11)
+    agent = rng.normal(size=(12, 3))
+    experts = [rng.normal(size=(9, 3)), rng.normal(size=(14, 3))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        match = best_demo_rewards(agent, experts, reg=reg)
+        loop = [ot_rewards(agent, e, reg=reg) for e in experts]
+    np.testing.assert_allclose(match.summed_rewards, [r.rewards.sum() for r in loop], atol=1e-8, rtol=0)
