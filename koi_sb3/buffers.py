@@ -170,14 +170,26 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         self._finished = []
 
     def _sample_slots(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
-        upper = self.buffer_size if self.full else self.pos
-        candidates = np.flatnonzero(self.ready[:upper].reshape(-1))
+        """Uniform over ready ``(row, env)`` slots, with replacement.
+
+        Rejection sampling: only the open episodes' slots are pending, so nearly every draw is
+        accepted; a scan of the whole mask is the fallback when few slots are ready.
+        """
+        upper = (self.buffer_size if self.full else self.pos) * self.n_envs
+        flat_ready = self.ready.reshape(-1)
+        # SB3 buffers draw from NumPy's global generator, which `model.set_random_seed` seeds.
+        chosen = np.random.randint(0, max(upper, 1), size=batch_size)  # noqa: NPY002
+        for _ in range(4):
+            rejected = ~flat_ready[chosen]
+            if not rejected.any():
+                return np.divmod(chosen, self.n_envs)
+            chosen[rejected] = np.random.randint(0, max(upper, 1), size=int(rejected.sum()))  # noqa: NPY002
+        candidates = np.flatnonzero(flat_ready[:upper])
         if candidates.size == 0:
             raise RuntimeError("no finished episode in the replay buffer yet: nothing can be sampled")
-        # SB3 buffers draw from NumPy's global generator, which `model.set_random_seed` seeds.
-        chosen = candidates[np.random.randint(0, candidates.size, size=batch_size)]  # noqa: NPY002
-        rows, env_indices = np.divmod(chosen, self.n_envs)
-        return rows, env_indices
+        rejected = ~flat_ready[chosen]
+        chosen[rejected] = candidates[np.random.randint(0, candidates.size, size=int(rejected.sum()))]  # noqa: NPY002
+        return np.divmod(chosen, self.n_envs)
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         """Sample ``batch_size`` ready transitions (with replacement) with n-step returns."""

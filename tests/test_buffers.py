@@ -124,3 +124,18 @@ def test_discarded_open_episode_stays_unsampleable():
                [{"koi": {"rewards": np.array([-7.0])}}])
     assert buffer.ready[:, 0].tolist()[:4] == [False, False, False, True]
     assert buffer.rewards[3, 0] == -7.0
+
+
+def test_sampling_is_uniform_over_ready_slots():
+    buffer = EpisodeRewardReplayBuffer(100, BOX, ACTION, n_envs=2, n_steps=1)  # 50 rows per env
+    feeder = EpisodeFeeder(buffer, lengths=[[6], [35]])
+    for _ in range(30):
+        feeder.step()
+    ready = buffer.ready[:30]
+    assert 0 < ready.sum() < ready.size  # env 1's long episode is still open
+    np.random.seed(0)
+    rows, envs = buffer._sample_slots(60_000)
+    assert buffer.ready[rows, envs].all()
+    counts = np.bincount(rows * 2 + envs, minlength=100)[np.flatnonzero(buffer.ready.reshape(-1))]
+    expected = 60_000 / ready.sum()
+    assert np.abs(counts - expected).max() < 5 * np.sqrt(expected)
