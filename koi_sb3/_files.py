@@ -27,6 +27,10 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
     try:
         yield temporary_path
         os.replace(temporary_path, target)
+    except OSError as error:
+        temporary_path.unlink(missing_ok=True)
+        # Name the file: "No space left on device" alone does not say what was being written.
+        raise OSError(error.errno, f"cannot write {target}: {error.strerror or error}") from error
     except BaseException:
         temporary_path.unlink(missing_ok=True)
         raise

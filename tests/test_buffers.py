@@ -133,7 +133,7 @@ def test_sampling_is_uniform_over_ready_slots():
         feeder.step()
     ready = buffer.ready[:30]
     assert 0 < ready.sum() < ready.size  # env 1's long episode is still open
-    np.random.seed(0)
+    np.random.seed(0)  # noqa: NPY002  (SB3 buffers sample from the global generator)
     rows, envs = buffer._sample_slots(60_000)
     assert buffer.ready[rows, envs].all()
     counts = np.bincount(rows * 2 + envs, minlength=100)[np.flatnonzero(buffer.ready.reshape(-1))]

@@ -1,3 +1,5 @@
+import errno
+
 import pytest
 
 from koi_sb3._files import atomic_write, atomic_write_text
@@ -9,9 +11,9 @@ def test_failure_mid_write_keeps_old_file_and_leaves_no_temporary(tmp_path):
 
     def write_then_fail(file):
         file.write(b"half")
-        raise OSError("disk full")
+        raise OSError(errno.ENOSPC, "No space left on device")
 
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(OSError, match=r"cannot write .*out\.bin: No space left on device"):
         atomic_write(path, write_then_fail)
     assert path.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["out.bin"]
