@@ -10,6 +10,12 @@ from pathlib import Path
 from typing import IO
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
@@ -26,6 +32,8 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
     temporary_path = Path(temporary)
     try:
         yield temporary_path
+        # mkstemp creates the file owner-only (0600); give it the mode a plain open() would.
+        os.chmod(temporary_path, 0o666 & ~_umask())
         os.replace(temporary_path, target)
     except OSError as error:
         temporary_path.unlink(missing_ok=True)

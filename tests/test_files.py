@@ -17,3 +17,11 @@ def test_failure_mid_write_keeps_old_file_and_leaves_no_temporary(tmp_path):
         atomic_write(path, write_then_fail)
     assert path.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["out.bin"]
+
+
+def test_written_files_get_the_usual_mode(tmp_path):
+    import os
+
+    atomic_write_text(tmp_path / "a.txt", "x")
+    (tmp_path / "b.txt").write_text("x")
+    assert os.stat(tmp_path / "a.txt").st_mode == os.stat(tmp_path / "b.txt").st_mode
