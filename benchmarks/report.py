@@ -1,6 +1,6 @@
 """Markdown tables from the benchmark results in docs/results/*.json (for docs/benchmarks.md).
 
-    python benchmarks/report.py cost sample_efficiency ablations bc_regulariser
+    python benchmarks/report.py cost sample_efficiency ablations bc_regulariser reward_ranking
 """
 
 from __future__ import annotations
@@ -23,11 +23,13 @@ def steps_cell(values: list[int | None]) -> str:
 def learning_table(data: dict[str, Any]) -> str:
     steps = list(data["results"][0]["success_at"])
     lines = ["| task | method | seeds | " + " | ".join(f"success @ {s}" for s in steps)
-             + " | steps to 50% | steps to 80% |",
-             "|" + "---|" * (5 + len(steps))]
+             + " | mean over all evaluations | steps to 50% | steps to 80% |",
+             "|" + "---|" * (6 + len(steps))]
     for row in data["results"]:
         cells = " | ".join(f"{row['success_at'][s]['mean']:.2f} ± {row['success_at'][s]['std']:.2f}" for s in steps)
-        lines.append(f"| {row['task']} | {row['method']} | {row['seeds']} | {cells} | "
+        overall = row.get("mean_success")
+        overall_cell = f"{overall['mean']:.2f} ± {overall['std']:.2f}" if overall else "-"
+        lines.append(f"| {row['task']} | {row['method']} | {row['seeds']} | {cells} | {overall_cell} | "
                      f"{steps_cell(row['steps_to_50'])} | {steps_cell(row['steps_to_80'])} |")
     return "\n".join(lines) + f"\n\nCommand: `{data['command']}` ({data['machine']}, {data['date']}, " \
                               f"{data['wall_seconds']} s)."
@@ -56,15 +58,25 @@ def cost_tables(data: dict[str, Any]) -> str:
                               f"{data['wall_seconds']} s)."
 
 
+def ranking_table(data: dict[str, Any]) -> str:
+    lines = ["| task | features | marginal | still | first subgoal | done | ordered |", "|---|---|---|---|---|---|---|"]
+    for row in data["rows"]:
+        summed = row["summed"]
+        lines.append(f"| {row['task']} | {row['features']} | {row['method']} | {summed['still']:.3f} | "
+                     f"{summed['first subgoal']:.3f} | {summed['done']:.3f} | {'yes' if row['ordered'] else 'no'} |")
+    return "\n".join(lines) + f"\n\nCommand: `{data['command']}` ({data['machine']}, {data['date']})."
+
+
 def main() -> None:
-    for name in sys.argv[1:] or ["cost", "sample_efficiency", "ablations", "bc_regulariser"]:
+    for name in sys.argv[1:] or ["cost", "sample_efficiency", "ablations", "bc_regulariser", "reward_ranking"]:
         path = RESULTS / f"{name}.json"
         if not path.exists():
             print(f"<!-- {path.name}: not run yet -->\n")
             continue
         data = json.loads(path.read_text())
         print(f"<!-- from docs/results/{path.name} -->")
-        print(cost_tables(data) if name == "cost" else learning_table(data))
+        tables = {"cost": cost_tables, "reward_ranking": ranking_table}.get(name, learning_table)
+        print(tables(data))
         print()
 
 

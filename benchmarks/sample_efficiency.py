@@ -79,8 +79,10 @@ def summarise(run_dirs: list[Path], report_steps: list[int]) -> list[dict[str, A
         for step in report_steps:
             values = [float(np.interp(step, s, v)) for s, v in runs]
             at[str(step)] = {"mean": float(np.mean(values)), "std": float(np.std(values))}
+        per_seed_mean = [float(np.mean(v)) for _, v in runs]
         results.append({
             "task": task, "method": label, "seeds": len(runs), "success_at": at,
+            "mean_success": {"mean": float(np.mean(per_seed_mean)), "std": float(np.std(per_seed_mean))},
             "steps_to_50": [steps_to(s, v, 0.5) for s, v in runs],
             "steps_to_80": [steps_to(s, v, 0.8) for s, v in runs],
         })
@@ -151,11 +153,12 @@ def report(run_dirs: list[Path], steps: int, name: str, overrides: dict[str, Any
     out.write_text(json.dumps(payload, indent=1) + "\n")
 
     print(f"\n{'task':24s} {'method':22s} " + " ".join(f"@{s:>6d}" for s in report_steps)
-          + "   steps to 50%      steps to 80%")
+          + "  all evals   steps to 50%      steps to 80%")
     for r in results:
         cells = " ".join(f"{r['success_at'][str(s)]['mean']:.2f}±{r['success_at'][str(s)]['std']:.2f}"
                          for s in report_steps)
-        print(f"{r['task']:24s} {r['method']:22s} {cells}   {format_steps(r['steps_to_50']):16s}  "
+        overall = f"{r['mean_success']['mean']:.2f}±{r['mean_success']['std']:.2f}"
+        print(f"{r['task']:24s} {r['method']:22s} {cells}  {overall}   {format_steps(r['steps_to_50']):16s}  "
               f"{format_steps(r['steps_to_80'])}")
     print(f"\nwrote {out} and {figure} ({wall:.0f} s)")
 
