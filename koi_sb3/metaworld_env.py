@@ -26,6 +26,7 @@ __all__ = [
     "MetaWorldAdapter",
     "available_tasks",
     "check_task",
+    "import_metaworld",
     "make_metaworld_env",
     "record_expert_demo",
 ]
@@ -43,12 +44,28 @@ GL_HELP = ("rendering needs an OpenGL library: on Debian run `apt-get install li
            "and set MUJOCO_GL=egl")
 
 
+def import_metaworld() -> Any:
+    """Import metaworld, turning a missing OpenGL library into a clear error.
+
+    MuJoCo loads its GL backend (MUJOCO_GL) when metaworld is imported, so a machine
+    without the library fails here, before any frame is rendered.
+    """
+    try:
+        import metaworld
+        import metaworld.env_dict
+        import metaworld.policies
+        import metaworld.wrappers
+    except (ImportError, AttributeError, OSError, RuntimeError) as error:
+        backend = os.environ.get("MUJOCO_GL", "")
+        raise RuntimeError(f"cannot load MuJoCo's OpenGL backend (MUJOCO_GL={backend!r}): {GL_HELP} "
+                           f"[{type(error).__name__}: {error}]") from error
+    return metaworld
+
+
 def available_tasks() -> list[str]:
     """Meta-World task names that have a scripted expert policy."""
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-    from metaworld.policies import ENV_POLICY_MAP
-
-    return sorted(set(ALL_V3_ENVIRONMENTS) & set(ENV_POLICY_MAP))
+    metaworld = import_metaworld()
+    return sorted(set(metaworld.env_dict.ALL_V3_ENVIRONMENTS) & set(metaworld.policies.ENV_POLICY_MAP))
 
 
 def check_task(task: str) -> str:
@@ -101,9 +118,7 @@ def make_metaworld_env(
         task_variation: keep this variation (0..49) at every reset, as a one-demo
             imitation setup needs; None samples a random variation at each reset.
     """
-    import metaworld  # noqa: F401  (registers the Meta-World gymnasium ids)
-    from metaworld.wrappers import RandomTaskSelectWrapper
-
+    RandomTaskSelectWrapper = import_metaworld().wrappers.RandomTaskSelectWrapper  # also registers the env ids
     check_task(task)
     if max_steps < 1:
         raise ValueError(f"`max_steps` must be >= 1, got {max_steps}")
@@ -145,11 +160,9 @@ def record_expert_demo(
     steps after the first success (some experts drift away after success).
     Infos keep ``success``, ``grasp_success`` and ``near_object`` per step.
     """
-    from metaworld.policies import ENV_POLICY_MAP
-
     env = make_metaworld_env(task, seed, max_steps=max_steps, render=render, image_size=image_size,
                              camera=camera, task_variation=task_variation)
-    policy_class: Any = ENV_POLICY_MAP[task]
+    policy_class: Any = import_metaworld().policies.ENV_POLICY_MAP[task]
     policy = policy_class()
     action_space = env.action_space
     assert isinstance(action_space, gym.spaces.Box)

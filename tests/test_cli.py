@@ -123,3 +123,18 @@ def test_ctrl_c_leaves_a_checkpoint_that_resume_continues(demo_file, tmp_path):
     steps = [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())]
     assert steps == [0, 200, 400, 600]
     assert (run / "logs" / "from_step_350" / "progress.csv").exists()
+
+
+def test_missing_gl_library_names_the_debian_packages(tmp_path):
+    # A GL backend whose library this machine lacks stands in for a machine without libEGL.
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": "osmesa"}
+    code = "from koi_sb3_cli.main import app; app()"
+    result = subprocess.run([sys.executable, "-c", code, "collect", "--out", str(tmp_path)], env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    assert "apt-get install libegl1 libgl1 libegl-mesa0" in result.stderr
+    assert "Traceback" not in result.stderr
