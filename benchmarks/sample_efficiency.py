@@ -67,11 +67,11 @@ def steps_to(steps: np.ndarray, success: np.ndarray, threshold: float) -> int | 
 
 
 def summarise(run_dirs: list[Path], report_steps: list[int]) -> list[dict[str, Any]]:
-    from koi_sb3.plots import _read_run
+    from koi_sb3.plots import read_run
 
     groups: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = {}
     for run_dir in run_dirs:
-        config, steps, success = _read_run(run_dir)
+        config, steps, success = read_run(run_dir)
         groups.setdefault((config["task"], run_dir.parent.name), []).append((steps, success))
     results = []
     for (task, label), runs in sorted(groups.items()):

@@ -236,13 +236,11 @@ def evaluate(
                                                       "(for `koi-sb3 reward`).")] = None,
 ) -> None:
     """Success rate and return of a trained model, as a table."""
-    import numpy as np
-
     from koi_sb3.algorithm import KOIDDPG
     from koi_sb3.config import TrainConfig
-    from koi_sb3.demos import Demonstration, save_demos
+    from koi_sb3.demos import save_demos
     from koi_sb3.metaworld_env import make_metaworld_env
-    from koi_sb3.pipeline import evaluate_success, load_run_config
+    from koi_sb3.pipeline import evaluate_success, load_run_config, record_rollout
 
     if not model.is_file():
         raise FileNotFoundError(f"model file {model} does not exist")
@@ -257,16 +255,8 @@ def evaluate(
     table.add_row(config.task, str(episodes), f"{result.success_rate:.0%}", f"{result.mean_return:.1f}")
     console.print(table)
     if save_rollout is not None:
-        observation, _ = env.reset()
-        observations, actions, done = [observation], [], False
-        while not done:
-            action, _ = agent.predict(observation, deterministic=True)
-            observation, _, terminated, truncated, _ = env.step(action)
-            observations.append(observation)
-            actions.append(action)
-            done = terminated or truncated
-        save_demos(save_rollout, [Demonstration(np.asarray(observations, dtype=np.float64),
-                                                np.asarray(actions, dtype=np.float64))])
+        episode, _, _ = record_rollout(agent, env)
+        save_demos(save_rollout, [episode])
         console.print(f"saved a rollout to {save_rollout}")
 
 

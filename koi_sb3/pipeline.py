@@ -59,6 +59,7 @@ __all__ = [
     "evaluate_success",
     "key_states_for",
     "make_semantic_source",
+    "record_rollout",
     "train",
 ]
 
@@ -150,20 +151,26 @@ class EvaluationResult:
     returns: tuple[float, ...]
 
 
+def record_rollout(model: Any, env: Any) -> tuple[Demonstration, float, bool]:
+    """One deterministic episode of ``model`` in a gymnasium ``env``: (episode, return, success)."""
+    observation, _ = env.reset()
+    observations, actions, done, total, info = [observation], [], False, 0.0, {}
+    while not done:
+        action, _ = model.predict(observation, deterministic=True)
+        observation, reward, terminated, truncated, info = env.step(action)
+        observations.append(observation)
+        actions.append(action)
+        total += float(reward)
+        done = terminated or truncated
+    episode = Demonstration(np.asarray(observations, dtype=np.float64), np.asarray(actions, dtype=np.float64))
+    return episode, total, bool(info.get("is_success", info.get("success", False)))
+
+
 def evaluate_success(model: Any, env: Any, episodes: int) -> EvaluationResult:
     """Run ``episodes`` deterministic episodes of ``model`` in a gymnasium ``env``."""
-    successes, returns = [], []
-    for _ in range(episodes):
-        observation, _ = env.reset()
-        done, total, info = False, 0.0, {}
-        while not done:
-            action, _ = model.predict(observation, deterministic=True)
-            observation, reward, terminated, truncated, info = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
-        successes.append(bool(info.get("is_success", info.get("success", False))))
-        returns.append(total)
-    return EvaluationResult(float(np.mean(successes)), float(np.mean(returns)), tuple(successes), tuple(returns))
+    outcomes = [record_rollout(model, env) for _ in range(episodes)]
+    successes, returns = tuple(o[2] for o in outcomes), tuple(o[1] for o in outcomes)
+    return EvaluationResult(float(np.mean(successes)), float(np.mean(returns)), successes, returns)
 
 
 class _AtMultiplesOf(BaseCallback):

@@ -25,7 +25,7 @@ from koi_sb3.demos import Demonstration
 from koi_sb3.keystates import KeyStates
 from koi_sb3.rewards import OTResult, ot_rewards
 
-__all__ = ["learning_curve_data", "plot_key_states", "plot_learning_curves", "plot_reward_comparison"]
+__all__ = ["learning_curve_data", "plot_key_states", "plot_learning_curves", "plot_reward_comparison", "read_run"]
 
 
 def _save(figure: Any, path: str | os.PathLike[str]) -> Path:
@@ -36,7 +36,8 @@ def _save(figure: Any, path: str | os.PathLike[str]) -> Path:
     return path
 
 
-def _read_run(run_dir: Path) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
+def read_run(run_dir: Path) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
+    """A run's config and its evaluations: ``(config, steps (E,), success rates (E,))``, sorted by step."""
     config_path, evaluations = run_dir / "config.json", run_dir / "evaluations.csv"
     if not config_path.is_file() or not evaluations.is_file():
         raise FileNotFoundError(f"{run_dir} is not a finished run directory (needs config.json and evaluations.csv)")
@@ -63,7 +64,7 @@ def learning_curve_data(run_dirs: Sequence[str | os.PathLike[str]],
     """
     groups: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
     for run_dir in run_dirs:
-        config, steps, success = _read_run(Path(run_dir))
+        config, steps, success = read_run(Path(run_dir))
         label = config["method"] if label_of is None else label_of(Path(run_dir), config)
         if len(steps):
             groups[(config["task"], label)].append((steps, success))
