@@ -105,20 +105,27 @@ def cosine_cost(agent: np.ndarray, expert: np.ndarray) -> np.ndarray:
         >>> cosine_cost(np.array([[1.0, 0.0]]), np.array([[1.0, 0.0], [0.0, 2.0], [-1.0, 0.0], [0.0, 0.0]]))
         array([[0., 1., 2., 1.]])
     """
-    agent = _check_features("agent", agent)
-    expert = _check_features("expert", expert)
-    if agent.shape[1] != expert.shape[1]:
-        raise ValueError(
-            f"`agent` has {agent.shape[1]} features per step but `expert` has {expert.shape[1]}: "
-            "they must be featurized the same way"
-        )
+    return _cosine_costs(agent, [expert])[0]
 
-    def unit_rows(x: np.ndarray) -> np.ndarray:
-        norms = np.linalg.norm(x, axis=1, keepdims=True)
-        return np.divide(x, norms, out=np.zeros_like(x), where=norms > 0)
 
-    cosine = unit_rows(agent) @ unit_rows(expert).T
-    return np.clip(1.0 - cosine, 0.0, 2.0)
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    norms = np.linalg.norm(x, axis=1, keepdims=True)
+    return np.divide(x, norms, out=np.zeros_like(x), where=norms > 0)
+
+
+def _cosine_costs(agent: np.ndarray, experts: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """:func:`cosine_cost` of one agent episode against several demos (the agent side normalised once)."""
+    agent_unit = _unit_rows(_check_features("agent", agent))
+    costs = []
+    for k, expert in enumerate(experts):
+        expert = _check_features("expert" if len(experts) == 1 else f"experts[{k}]", expert)
+        if agent_unit.shape[1] != expert.shape[1]:
+            raise ValueError(
+                f"`agent` has {agent_unit.shape[1]} features per step but `expert` has {expert.shape[1]}: "
+                "they must be featurized the same way"
+            )
+        costs.append(np.clip(1.0 - agent_unit @ _unit_rows(expert).T, 0.0, 2.0))
+    return costs
 
 
 def _check_weights(name: str, weights: np.ndarray | None, length: int) -> np.ndarray:
@@ -326,7 +333,7 @@ def best_demo_rewards(
         raise ValueError(f"got {len(experts)} demonstrations but {len(weights)} expert weight arrays")
     if reg <= 0 or max_iter < 1:
         raise ValueError(f"`reg` must be > 0 and `max_iter` >= 1, got {reg} and {max_iter}")
-    costs = [cosine_cost(agent, expert) for expert in experts]
+    costs = _cosine_costs(agent, experts)
     nus = [_check_weights(f"expert_weights[{k}]", w, c.shape[1]) for k, (w, c) in enumerate(zip(weights, costs,
                                                                                                 strict=True))]
     steps, longest = costs[0].shape[0], max(c.shape[1] for c in costs)
