@@ -14,6 +14,19 @@ Layout of a run directory::
     checkpoints/           latest.zip, latest_replay_buffer.pkl, state.json
     final_model.zip        the trained KOIDDPG
     learning_curve.png     success rate against env steps
+
+Example (the key states a method uses, on a small synthetic demo):
+    >>> import numpy as np
+    >>> from koi_sb3.config import TrainConfig
+    >>> demo = Demonstration(np.cumsum(np.ones((41, 2)), axis=0), np.zeros((40, 1)),
+    ...                      infos={"success": (np.arange(40) >= 30).astype(float)})
+    >>> make_semantic_source("info", "drawer-close-v3")
+    InfoFlagSemantic(flags=('success',))
+    >>> keys = key_states_for(TrainConfig(task="drawer-close-v3", method="koi", motion="state"), [demo])[0]
+    >>> keys.semantic, len(keys.motion)
+    ((31,), 1)
+    >>> float(key_states_for(TrainConfig(method="rot"), [demo])[0].weights.std())
+    0.0
 """
 
 from __future__ import annotations

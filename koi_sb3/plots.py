@@ -1,7 +1,20 @@
-"""Figures: learning curves over seeds, key-state contact sheets, marginals, OT plans.
+r"""Figures: learning curves over seeds, key-state contact sheets, marginals, OT plans.
 
 Every function writes a PNG atomically and returns the data it drew, so a figure
 can be checked (and re-drawn) from numbers.
+
+Example (two seeds of one method, from run directories as `koi-sb3 train` writes them):
+    >>> import json, pathlib, tempfile
+    >>> root = pathlib.Path(tempfile.mkdtemp())
+    >>> for seed, rates in enumerate([(0.0, 1.0), (0.0, 0.0)]):
+    ...     run = root / f"seed{seed}"
+    ...     run.mkdir()
+    ...     _ = (run / "config.json").write_text(json.dumps({"task": "drawer-open-v3", "method": "koi"}))
+    ...     rows = "".join(f"{step},{rate},0,1\n" for step, rate in zip((0, 1000), rates))
+    ...     _ = (run / "evaluations.csv").write_text("step,success_rate,mean_return,episodes\n" + rows)
+    >>> rows = plot_learning_curves(sorted(root.glob("seed*")), root / "curves.png")
+    >>> [(r["step"], r["mean"], r["seeds"]) for r in rows]
+    [(0, 0.0, 2), (1000, 0.5, 2)]
 """
 
 from __future__ import annotations
