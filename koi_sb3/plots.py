@@ -105,7 +105,8 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]], out_png: st
             data = [r for r in rows if r["task"] == task and r["method"] == method]
             steps = np.array([r["step"] for r in data])
             mean, std = np.array([r["mean"] for r in data]), np.array([r["std"] for r in data])
-            line = axis.plot(steps, mean, label=f"{method} ({data[0]['seeds']} seeds)")[0]
+            seeds = data[0]["seeds"]
+            line = axis.plot(steps, mean, label=f"{method} ({seeds} seed{'' if seeds == 1 else 's'})")[0]
             axis.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2,
                               color=line.get_color())
         axis.set(title=task, xlabel="env steps", ylabel="success rate", ylim=(-0.05, 1.05))
