@@ -1,4 +1,4 @@
-"""Longer learning checks (`bash .ci/test.sh -m slow`, about 2 minutes)."""
+"""Longer learning checks (`bash .ci/test.sh -m slow`, about 1 minute)."""
 
 import pytest
 
