@@ -83,6 +83,8 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
                 raise ValueError(
                     f"KOIRewardWrapper needs a Box or flattenable observation space, got {space}"
                 ) from error
+        # Decided once: `self.observation_space` walks the wrapper chain, and this runs every step.
+        self._flat_space = None if isinstance(space, spaces.Box) else space
         obs_dim = spaces.flatdim(space)
         for k, demo in enumerate(demos):
             if demo.observations.shape[1] != obs_dim:
@@ -107,9 +109,9 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
         return observations if self.featurizer is None else np.asarray(self.featurizer(observations))
 
     def _flatten(self, observation: Any) -> np.ndarray:
-        if isinstance(self.observation_space, spaces.Box):
+        if self._flat_space is None:
             return np.asarray(observation, dtype=np.float64).reshape(-1)
-        return np.asarray(spaces.flatten(self.observation_space, observation), dtype=np.float64)
+        return np.asarray(spaces.flatten(self._flat_space, observation), dtype=np.float64)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         # A reset in the middle of an episode discards the partial episode.
