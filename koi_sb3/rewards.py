@@ -105,7 +105,7 @@ def cosine_cost(agent: np.ndarray, expert: np.ndarray) -> np.ndarray:
         >>> cosine_cost(np.array([[1.0, 0.0]]), np.array([[1.0, 0.0], [0.0, 2.0], [-1.0, 0.0], [0.0, 0.0]]))
         array([[0., 1., 2., 1.]])
     """
-    return _cosine_costs(agent, [expert])[0]
+    return _cosine_costs(agent, [expert])[0][0]
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
@@ -113,10 +113,14 @@ def _unit_rows(x: np.ndarray) -> np.ndarray:
     return np.divide(x, norms, out=np.zeros_like(x), where=norms > 0)
 
 
-def _cosine_costs(agent: np.ndarray, experts: Sequence[np.ndarray]) -> list[np.ndarray]:
-    """:func:`cosine_cost` of one agent episode against several demos (the agent side normalised once)."""
+def _cosine_costs(agent: np.ndarray, experts: Sequence[np.ndarray]) -> tuple[np.ndarray, list[int]]:
+    """:func:`cosine_cost` of one agent episode against D demos, in one ``(D, T, N_max)`` array.
+
+    The agent side is normalised once; demos shorter than ``N_max`` get zero cost on their
+    padded columns. Returns the costs and each demo's real length.
+    """
     agent_unit = _unit_rows(_check_features("agent", agent))
-    costs = []
+    expert_units = []
     for k, expert in enumerate(experts):
         expert = _check_features("expert" if len(experts) == 1 else f"experts[{k}]", expert)
         if agent_unit.shape[1] != expert.shape[1]:
@@ -124,8 +128,14 @@ def _cosine_costs(agent: np.ndarray, experts: Sequence[np.ndarray]) -> list[np.n
                 f"`agent` has {agent_unit.shape[1]} features per step but `expert` has {expert.shape[1]}: "
                 "they must be featurized the same way"
             )
-        costs.append(np.clip(1.0 - agent_unit @ _unit_rows(expert).T, 0.0, 2.0))
-    return costs
+        expert_units.append(_unit_rows(expert))
+    widths = [len(e) for e in expert_units]
+    costs = np.zeros((len(expert_units), len(agent_unit), max(widths)))
+    for k, expert_unit in enumerate(expert_units):
+        similarity = np.matmul(agent_unit, expert_unit.T, out=costs[k, :, : widths[k]])
+        np.subtract(1.0, similarity, out=similarity)
+        np.clip(similarity, 0.0, 2.0, out=similarity)
+    return costs, widths
 
 
 def _check_weights(name: str, weights: np.ndarray | None, length: int) -> np.ndarray:
@@ -231,25 +241,37 @@ def sinkhorn_batch(
         >>> bool(np.allclose(plans[1], reference))
         True
     """
-    problems, steps, width = cost.shape
-    # Kernels of a chunk stay in the CPU cache across iterations, as a single POT call's does.
+    kernel = _kernel(cost, reg)
+    u, v = _sinkhorn_scalings(agent_weights, expert_weights, kernel, widths, max_iter, stop_threshold)
+    return u[:, :, None] * kernel * v[:, None, :]
+
+
+def _kernel(cost: np.ndarray, reg: float) -> np.ndarray:
+    kernel = np.divide(cost, -reg)  # as POT writes it, so that the kernels agree to the last bit
+    return np.exp(kernel, out=kernel)
+
+
+def _sinkhorn_scalings(agent_weights: np.ndarray, expert_weights: np.ndarray, kernel: np.ndarray,
+                       widths: Sequence[int] | None, max_iter: int,
+                       stop_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """The scalings ``u (D, T)`` and ``v (D, N)`` of :func:`sinkhorn_batch`'s plans ``u_i K_ij v_j``."""
+    problems, steps, width = kernel.shape
+    # A chunk's kernels stay in the CPU's L2 cache across iterations, as a single POT call's does.
     chunk = max(1, _CACHE_BYTES // (steps * width * 8))
     columns = np.arange(width)[None, :]
     sizes = np.full(problems, width) if widths is None else np.asarray(widths)
     v_start = np.where(columns < sizes[:, None], 1.0 / sizes[:, None], 0.0)
-    plans = [_sinkhorn_chunk(agent_weights, expert_weights[i: i + chunk], cost[i: i + chunk], v_start[i: i + chunk],
-                             reg, max_iter, stop_threshold) for i in range(0, problems, chunk)]
-    return np.concatenate(plans, axis=0)
+    scalings = [_sinkhorn_chunk(agent_weights, expert_weights[i: i + chunk], kernel[i: i + chunk],
+                                v_start[i: i + chunk], max_iter, stop_threshold) for i in range(0, problems, chunk)]
+    return np.concatenate([u for u, _ in scalings]), np.concatenate([v for _, v in scalings])
 
 
 _CACHE_BYTES = 1024 * 1024
 
 
-def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, cost: np.ndarray, v_start: np.ndarray,
-                    reg: float, max_iter: int, stop_threshold: float) -> np.ndarray:
-    kernel = np.exp(cost / -reg)  # (D, T, N)
-    problems, steps, _ = cost.shape
-    a = agent_weights[None, :]
+def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, kernel: np.ndarray, v_start: np.ndarray,
+                    max_iter: int, stop_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    problems, steps, _ = kernel.shape
     u_out = np.full((problems, steps), 1.0 / steps)
     v_out = v_start.copy()
     # Working copies hold the problems still iterating; a problem leaves them when it stops.
@@ -260,13 +282,11 @@ def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, cost:
         # Iterate up to POT's next error check without per-iteration checks; on a non-finite
         # value, replay this block from its start one checked iteration at a time (below).
         block_end = min(max_iter, (iteration // 10 + 1) * 10 + 1 if iteration % 10 else iteration + 1)
-        u_start, v_start = u, v
-        for _ in range(iteration, block_end):
-            v = b / np.matmul(u[:, None, :], k)[:, 0, :]
-            u = a / np.matmul(k, v[:, :, None])[:, :, 0]
+        u_start, v_start = u.copy(), v.copy()
+        _iterate_in_place(u, v, agent_weights, b, k, block_end - iteration)
         finished = np.zeros(len(active), dtype=bool)
         if not np.isfinite(u.sum() + v.sum()):
-            u, v, finished = _replay_with_checks(u_start, v_start, a, b, k, iteration, block_end)
+            u, v, finished = _replay_with_checks(u_start, v_start, agent_weights[None, :], b, k, iteration, block_end)
         iteration = block_end
         if (iteration - 1) % 10 == 0:  # POT checks the error after iterations 0, 10, 20, ...
             converged = np.linalg.norm(v * np.matmul(u[:, None, :], k)[:, 0, :] - b, axis=1) < stop_threshold
@@ -278,7 +298,24 @@ def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, cost:
             if len(active) == 0:
                 break
     u_out[active], v_out[active] = u, v
-    return u_out[:, :, None] * kernel * v_out[:, None, :]
+    return u_out, v_out
+
+
+def _iterate_in_place(u: np.ndarray, v: np.ndarray, a: np.ndarray, b: np.ndarray, k: np.ndarray, count: int) -> None:
+    """``count`` Sinkhorn-Knopp iterations on ``u (D, T)`` and ``v (D, N)``, written into them.
+
+    Preallocated outputs and views keep each iteration at four numpy calls with no
+    allocation: at ``T = 100`` the arithmetic is a few microseconds, as cheap as the calls.
+    """
+    problems, steps, width = k.shape
+    kernel_t_u, kernel_v = np.empty((problems, 1, width)), np.empty((problems, steps, 1))
+    u_row, u_column, v_row, v_column = u[:, None, :], u[:, :, None], v[:, None, :], v[:, :, None]
+    b_row, a_column = b[:, None, :], a[None, :, None]
+    for _ in range(count):
+        np.matmul(u_row, k, out=kernel_t_u)
+        np.divide(b_row, kernel_t_u, out=v_row)
+        np.matmul(k, v_column, out=kernel_v)
+        np.divide(a_column, kernel_v, out=u_column)
 
 
 def _replay_with_checks(u: np.ndarray, v: np.ndarray, a: np.ndarray, b: np.ndarray, k: np.ndarray, start: int,
@@ -333,24 +370,23 @@ def best_demo_rewards(
         raise ValueError(f"got {len(experts)} demonstrations but {len(weights)} expert weight arrays")
     if reg <= 0 or max_iter < 1:
         raise ValueError(f"`reg` must be > 0 and `max_iter` >= 1, got {reg} and {max_iter}")
-    costs = _cosine_costs(agent, experts)
-    nus = [_check_weights(f"expert_weights[{k}]", w, c.shape[1]) for k, (w, c) in enumerate(zip(weights, costs,
-                                                                                                strict=True))]
-    steps, longest = costs[0].shape[0], max(c.shape[1] for c in costs)
-    padded_cost = np.zeros((len(costs), steps, longest))
-    padded_nu = np.zeros((len(costs), longest))
-    for k, (c, nu) in enumerate(zip(costs, nus, strict=True)):
-        padded_cost[k, :, : c.shape[1]] = c
-        padded_nu[k, : c.shape[1]] = nu
-    plans = sinkhorn_batch(np.full(steps, 1.0 / steps), padded_nu, padded_cost, reg, max_iter, stop_threshold,
-                           widths=[c.shape[1] for c in costs])
-    rewards = -(plans * padded_cost).sum(axis=2)
+    cost, widths = _cosine_costs(agent, experts)
+    nu = np.zeros(cost.shape[::2])  # (D, N_max): zero weight on padded columns
+    for k, (w, width) in enumerate(zip(weights, widths, strict=True)):
+        nu[k, :width] = _check_weights(f"expert_weights[{k}]", w, width)
+    steps = cost.shape[1]
+    kernel = _kernel(cost, reg)
+    u, v = _sinkhorn_scalings(np.full(steps, 1.0 / steps), nu, kernel, widths, max_iter, stop_threshold)
+    # reward_i = -sum_j u_i K_ij v_j C_ij: one product and one matrix-vector pass per demo; only
+    # the chosen demo's plan is formed.
+    rewards = -u * np.matmul(kernel * cost, v[:, :, None])[:, :, 0]
     summed = rewards.sum(axis=1)
     best = int(np.argmax(summed))
-    width = costs[best].shape[1]
-    plan = plans[best, :, :width]
-    result = OTResult(rewards=rewards[best], plan=plan, cost=costs[best], total_cost=float(-summed[best]),
-                      marginal_error=float(np.abs(plan.sum(axis=0) - nus[best]).sum()))
+    width = widths[best]
+    plan = u[best, :, None] * kernel[best, :, :width] * v[best, None, :width]
+    marginal_error = float(np.abs(plan.sum(axis=0) - nu[best, :width]).sum())
+    result = OTResult(rewards=rewards[best], plan=plan, cost=cost[best, :, :width].copy(),
+                      total_cost=float(-summed[best]), marginal_error=marginal_error)
     return DemoMatch(rewards=rewards[best], demo_index=best, result=result, summed_rewards=summed)
 
 

@@ -136,6 +136,22 @@ def test_several_demos_match_a_loop_of_pot_calls(lengths):
     assert match.result.marginal_error == pytest.approx(loop[best].marginal_error, abs=1e-8)
 
 
+def test_kernels_split_into_cache_sized_chunks_give_the_same_rewards(monkeypatch):
+    import koi_sb3.rewards as rewards_module
+
+    rng = np.random.default_rng(3)
+    agent = rng.normal(size=(30, 5))
+    experts = [rng.normal(size=(n, 5)) for n in (20, 25, 18, 25)]
+    whole = best_demo_rewards(agent, experts)
+    monkeypatch.setattr(rewards_module, "_CACHE_BYTES", 30 * 25 * 8 * 2)  # two problems per chunk
+    halves = best_demo_rewards(agent, experts)
+    monkeypatch.setattr(rewards_module, "_CACHE_BYTES", 1)  # one problem per chunk
+    singles = best_demo_rewards(agent, experts)
+    for split in (halves, singles):
+        np.testing.assert_allclose(split.summed_rewards, whole.summed_rewards, atol=1e-14, rtol=0)
+        np.testing.assert_allclose(split.result.plan, whole.result.plan, atol=1e-14, rtol=0)
+
+
 def test_batch_stops_each_problem_like_pot():
     # One easy problem (converges and stops early) next to a hard one (runs all iterations).
     rng = np.random.default_rng(9)
