@@ -242,6 +242,7 @@ class KOIDDPG(DDPG):
         self.actor.set_training_mode(False)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.bc_actor.load_state_dict(self.actor.state_dict())
+        self._forget_bc_actions()
         return losses
 
     def demo_mse(self) -> float:
@@ -255,8 +256,12 @@ class KOIDDPG(DDPG):
         """``min`` over the Q heads (the public code's actor and Q-filter use the min), ``(B, 1)``."""
         return th.cat(self.critic(observations, actions), dim=1).min(dim=1, keepdim=True).values
 
-    def bc_weight(self, observations: th.Tensor, q_policy: th.Tensor) -> th.Tensor:
-        """``lam`` for a batch (see ``bc_weight_mode``); ``q_policy`` is ``Q(s, a)``, ``(B, 1)``."""
+    def bc_weight(self, observations: th.Tensor, q_policy: th.Tensor,
+                  bc_actions: th.Tensor | None = None) -> th.Tensor:
+        """``lam`` for a batch (see ``bc_weight_mode``); ``q_policy`` is ``Q(s, a)``, ``(B, 1)``.
+
+        ``bc_actions``: ``pi_bc(s)`` if already known (``train`` keeps them in the replay buffer).
+        """
         if self.bc_weight_mode == "off" or len(self.demo_observations) == 0:
             return th.zeros((), device=self.device)
         if self.bc_weight_mode == "constant":
@@ -266,7 +271,9 @@ class KOIDDPG(DDPG):
             progress = min(1.0, self.num_timesteps / max(float(duration), 1.0))
             return th.tensor(start + (end - start) * progress, device=self.device)
         with th.no_grad():
-            q_bc = self._q(observations, self.bc_actor(observations))
+            if bc_actions is None:
+                bc_actions = self.bc_actor(observations)
+            q_bc = self._q(observations, bc_actions)
             return (q_bc > q_policy.detach()).float().mean()
 
     def bc_loss(self, demo_observations: th.Tensor, demo_actions: th.Tensor) -> th.Tensor:
@@ -277,25 +284,32 @@ class KOIDDPG(DDPG):
         """
         return self._bc_loss_of(demo_actions - self.actor(demo_observations))
 
-    def _bc_loss_of(self, error: th.Tensor) -> th.Tensor:
+    def _bc_loss_of(self, error: th.Tensor, weights: th.Tensor | None = None) -> th.Tensor:
         if self.bc_loss_form == "norm":
-            return th.linalg.vector_norm(error, dim=1).mean()
-        std = max(self.actor_noise_std, 1e-3)
-        log_normaliser = float(np.log(std) + 0.5 * np.log(2 * np.pi))
-        return (error.pow(2) / (2 * std**2) + log_normaliser).sum(dim=1).mean()
+            per_row = th.linalg.vector_norm(error, dim=1)
+        else:
+            std = max(self.actor_noise_std, 1e-3)
+            log_normaliser = float(np.log(std) + 0.5 * np.log(2 * np.pi))
+            per_row = (error.pow(2) / (2 * std**2) + log_normaliser).sum(dim=1)
+        return per_row.mean() if weights is None else (per_row * weights).sum()
 
-    def actor_loss(self, observations: th.Tensor) -> tuple[th.Tensor, dict[str, float]]:
+    def actor_loss(self, observations: th.Tensor,
+                   bc_actions: th.Tensor | None = None) -> tuple[th.Tensor, dict[str, float]]:
         """``-(1 - lam) Q(s, a) + alpha lam L_BC(s_d, a_d)`` on a replay batch of observations.
 
         As in the public code, ``a = clip(pi(s) + clip(N(0, std), -0.3, 0.3), -1, 1)`` is a
-        sampled action (std = ``actor_noise_std``; 0 gives DDPG's ``a = pi(s)``).
+        sampled action (std = ``actor_noise_std``; 0 gives DDPG's ``a = pi(s)``); the demo
+        batch is as large as the replay batch, drawn with replacement. ``bc_actions``:
+        ``pi_bc(s)`` for the Q-filter, if known.
         """
         batch = observations.shape[0]
         use_bc = self.bc_weight_mode != "off" and self.bc_alpha > 0 and len(self.demo_observations) > 0
         if use_bc:
-            # One actor forward for the replay batch and an equally large demo batch.
+            # A demo row drawn k times counts k times, but goes through the actor once: a demo of
+            # 100 steps costs 100 rows, not 256. One actor forward serves both batches.
             index = th.randint(len(self.demo_observations), (batch,), device=self.device)
-            outputs = self.actor(th.cat([observations, self.demo_observations[index]]))
+            demo_rows, counts = th.unique(index, return_counts=True)
+            outputs = self.actor(th.cat([observations, self.demo_observations[demo_rows]]))
             actions, demo_predictions = outputs[:batch], outputs[batch:]
         else:
             actions = self.actor(observations)
@@ -303,11 +317,11 @@ class KOIDDPG(DDPG):
             noise = (th.randn_like(actions) * self.actor_noise_std).clamp(-0.3, 0.3)
             actions = (actions + noise).clamp(-1.0, 1.0)
         q_policy = self._q(observations, actions)
-        lam = self.bc_weight(observations, q_policy)
+        lam = self.bc_weight(observations, q_policy, bc_actions)
         loss = -(1.0 - lam) * q_policy.mean()
         stats = {"lambda": float(lam), "q_policy": q_policy.detach().mean().item()}
         if use_bc and float(lam) > 0:
-            bc_loss = self._bc_loss_of(self.demo_actions[index] - demo_predictions)
+            bc_loss = self._bc_loss_of(self.demo_actions[demo_rows] - demo_predictions, counts / batch)
             loss = loss + self.bc_alpha * lam * bc_loss
             stats["bc_loss"] = bc_loss.item()
         return loss, stats
@@ -321,7 +335,8 @@ class KOIDDPG(DDPG):
         actor_losses, critic_losses, stats_log = [], [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
-            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            rows, env_indices = self.replay_buffer.sample_slots(batch_size)
+            replay_data = self.replay_buffer.samples_at(rows, env_indices, env=self._vec_normalize_env)
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
             with th.no_grad():
                 noise = replay_data.actions.clone().data.normal_(0, self.target_policy_noise)
@@ -343,7 +358,7 @@ class KOIDDPG(DDPG):
                 # The critic's weights get no gradient from the actor loss (SB3 computes and then
                 # discards it); freezing them skips that part of the backward pass.
                 self.critic.requires_grad_(False)
-                actor_loss, stats = self.actor_loss(replay_data.observations)
+                actor_loss, stats = self.actor_loss(replay_data.observations, self._bc_actions_at(rows, env_indices))
                 actor_losses.append(actor_loss.item())
                 stats_log.append(stats)
                 self.actor.optimizer.zero_grad()
@@ -362,6 +377,36 @@ class KOIDDPG(DDPG):
             self.logger.record("train/actor_loss", np.mean(actor_losses))
             for key in sorted({key for stats in stats_log for key in stats}):
                 self.logger.record(f"train/{key}", np.mean([s[key] for s in stats_log if key in s]))
+
+    def _bc_actions_at(self, rows: np.ndarray, env_indices: np.ndarray) -> th.Tensor | None:
+        """``pi_bc(s)`` of sampled slots for the Q-filter, each slot's computed once (pi_bc is frozen).
+
+        None (computed per batch instead) when the Q-filter is off, or when VecNormalize
+        normalises observations with statistics that keep changing.
+        """
+        if self.bc_weight_mode != "qfilter" or self._vec_normalize_env is not None:
+            return None
+        assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
+
+        def bc_actions_of(observations: np.ndarray) -> np.ndarray:
+            with th.no_grad():
+                return self.bc_actor(th.as_tensor(observations, device=self.device)).cpu().numpy()
+
+        return th.as_tensor(self.replay_buffer.cached_actions(rows, env_indices, bc_actions_of), device=self.device)
+
+    def _forget_bc_actions(self) -> None:
+        buffer = getattr(self, "replay_buffer", None)
+        if isinstance(buffer, EpisodeRewardReplayBuffer):
+            buffer.clear_cached_actions()
+
+    def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
+        super().load_replay_buffer(path, truncate_last_traj)
+        self._forget_bc_actions()  # the stored pi_bc actions may come from another BC actor
+
+    def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True,
+                       device: th.device | str = "auto") -> None:
+        super().set_parameters(load_path_or_dict, exact_match, device)
+        self._forget_bc_actions()
 
     # ---- rollouts ---------------------------------------------------------------------------------
 

@@ -24,6 +24,7 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -66,6 +67,9 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             calls :meth:`write_episode_rewards`.
         success_bonus: added to every step of an episode whose final info has
             ``is_success`` (LIBERO's +5 in the paper).
+
+    Besides SB3's ``sample``, :meth:`sample_slots` and :meth:`samples_at` split sampling in
+    two, so that a learner can look up per-slot values with :meth:`cached_actions`.
     """
 
     def __init__(
@@ -95,6 +99,8 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         self.ready = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         self._open_rows: list[list[int]] = [[] for _ in range(self.n_envs)]
         self._finished: list[FinishedEpisode] = []
+        self._cached_actions: np.ndarray | None = None  # (buffer_size, n_envs, action_dim), made on first use
+        self._cache_valid = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
 
     @property
     def num_ready(self) -> int:
@@ -119,6 +125,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
                 )
         super().add(obs, next_obs, action, reward, done, infos)
         self.ready[row] = False
+        self._cache_valid[row] = False
         for env_index in range(self.n_envs):
             self._open_rows[env_index].append(row)
             if done[env_index]:
@@ -168,8 +175,35 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         self.ready = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         self.discard_open_episodes()
         self._finished = []
+        self.clear_cached_actions()
 
-    def _sample_slots(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+    def cached_actions(self, rows: np.ndarray, env_indices: np.ndarray,
+                       compute: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        """``(B, action_dim)`` values of a fixed function of the observation at these slots.
+
+        ``compute`` maps ``(k, *obs_shape)`` stored observations to ``(k, action_dim)``; it
+        runs once per slot, on the slots not seen since they were written. KOIDDPG keeps its
+        frozen BC actor's actions here (the Q-filter needs them for every sampled batch).
+        :meth:`add` forgets the row it writes; call :meth:`clear_cached_actions` when the
+        function changes.
+        """
+        if self._cached_actions is None:
+            action_dim = int(np.prod(self.action_space.shape or (1,)))
+            self._cached_actions = np.zeros((self.buffer_size, self.n_envs, action_dim), dtype=np.float32)
+        missing = ~self._cache_valid[rows, env_indices]
+        if missing.any():
+            # Slots drawn twice in one batch are computed twice; that is rare and harmless.
+            new_rows, new_envs = rows[missing], env_indices[missing]
+            values = np.asarray(compute(self.observations[new_rows, new_envs]), dtype=np.float32)
+            self._cached_actions[new_rows, new_envs] = values.reshape(len(new_rows), -1)
+            self._cache_valid[new_rows, new_envs] = True
+        return self._cached_actions[rows, env_indices]
+
+    def clear_cached_actions(self) -> None:
+        """Forget every value stored by :meth:`cached_actions`."""
+        self._cache_valid[:] = False
+
+    def sample_slots(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
         """Uniform over ready ``(row, env)`` slots, with replacement.
 
         Rejection sampling: only the open episodes' slots are pending, so nearly every draw is
@@ -193,7 +227,11 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         """Sample ``batch_size`` ready transitions (with replacement) with n-step returns."""
-        rows, env_indices = self._sample_slots(batch_size)
+        return self.samples_at(*self.sample_slots(batch_size), env=env)
+
+    def samples_at(self, rows: np.ndarray, env_indices: np.ndarray,
+                   env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """The transitions at these ``(row, env)`` slots (from :meth:`sample_slots`), with n-step returns."""
         return self._get_samples(rows, env=env, env_indices=env_indices)
 
     def _get_samples(

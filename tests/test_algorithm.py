@@ -82,8 +82,8 @@ class NaNReward(gym.Wrapper):
 class RecordingBuffer(EpisodeRewardReplayBuffer):
     sampled_rewards: list
 
-    def sample(self, batch_size, env=None):
-        batch = super().sample(batch_size, env)
+    def samples_at(self, rows, env_indices, env=None):
+        batch = super().samples_at(rows, env_indices, env)
         self.__dict__.setdefault("sampled_rewards", []).append(batch.rewards.numpy().copy())
         return batch
 
@@ -197,3 +197,29 @@ def test_critic_warmup_leaves_the_actor_alone(cartpole_demo):
     assert not all(th.equal(a, b) for a, b in zip(critic_before, model.critic.parameters(), strict=True))
     # the critic's target follows the critic during the warm-up (otherwise it bootstraps from noise)
     assert not all(th.equal(a, b) for a, b in zip(target_before, model.critic_target.parameters(), strict=True))
+
+
+def test_qfilter_uses_the_current_bc_actor_for_sampled_slots(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
+    model.learn(200)
+    rows, envs = model.replay_buffer.sample_slots(64)
+    observations = model.replay_buffer.samples_at(rows, envs).observations
+    with th.no_grad():
+        np.testing.assert_allclose(model._bc_actions_at(rows, envs), model.bc_actor(observations), atol=1e-6)
+    model.pretrain_bc(steps=50, learning_rate=1e-2)  # a new BC actor: stored pi_bc actions are stale
+    with th.no_grad():
+        np.testing.assert_allclose(model._bc_actions_at(rows, envs), model.bc_actor(observations), atol=1e-6)
+
+
+def test_bc_term_equals_the_mean_over_the_sampled_demo_batch(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_weight_mode="constant",
+                    **SMALL)
+    observations = th.as_tensor(np.tile(cartpole_demo.observations, (2, 1))[:100], dtype=th.float32)
+    th.manual_seed(5)
+    _, stats = model.actor_loss(observations)
+    th.manual_seed(5)
+    index = th.randint(len(model.demo_observations), (100,))  # the draw actor_loss makes
+    with th.no_grad():
+        expected = model.bc_loss(model.demo_observations[index], model.demo_actions[index])
+    assert len(th.unique(index)) < 100  # the demo (60 steps) is shorter than the batch: rows repeat
+    assert stats["bc_loss"] == pytest.approx(expected.item(), rel=1e-5)

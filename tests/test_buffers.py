@@ -134,8 +134,33 @@ def test_sampling_is_uniform_over_ready_slots():
     ready = buffer.ready[:30]
     assert 0 < ready.sum() < ready.size  # env 1's long episode is still open
     np.random.seed(0)  # noqa: NPY002  (SB3 buffers sample from the global generator)
-    rows, envs = buffer._sample_slots(60_000)
+    rows, envs = buffer.sample_slots(60_000)
     assert buffer.ready[rows, envs].all()
     counts = np.bincount(rows * 2 + envs, minlength=100)[np.flatnonzero(buffer.ready.reshape(-1))]
     expected = 60_000 / ready.sum()
     assert np.abs(counts - expected).max() < 5 * np.sqrt(expected)
+
+
+def test_cached_actions_are_computed_once_per_slot_and_forgotten_when_the_row_is_rewritten():
+    buffer = EpisodeRewardReplayBuffer(12, BOX, ACTION, n_envs=2, n_steps=1, gamma=GAMMA)  # 6 rows of 2 envs
+    feeder = EpisodeFeeder(buffer, [[3], [2]])
+    for _ in range(6):
+        feeder.step()
+    calls = []
+
+    def first_value(observations):  # a function of the stored observation: its transition id
+        calls.append(len(observations))
+        return observations[:, :1]
+
+    rows, envs = np.array([0, 1, 1, 5]), np.array([0, 1, 1, 0])
+    np.testing.assert_array_equal(buffer.cached_actions(rows, envs, first_value)[:, 0],
+                                  buffer.observations[rows, envs, 0])
+    assert calls == [4]
+    buffer.cached_actions(rows, envs, first_value)
+    assert calls == [4], "cached slots must not be computed again"
+    feeder.step()  # wraps around: row 0 now holds new transitions
+    values = buffer.cached_actions(rows, envs, first_value)
+    assert calls == [4, 1] and values[0, 0] == buffer.observations[0, 0, 0] == 12
+    buffer.clear_cached_actions()
+    buffer.cached_actions(rows, envs, first_value)
+    assert calls == [4, 1, 4]
