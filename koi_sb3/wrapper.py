@@ -109,8 +109,8 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
         return observations if self.featurizer is None else np.asarray(self.featurizer(observations))
 
     def _flatten(self, observation: Any) -> np.ndarray:
-        if self._flat_space is None:
-            return np.asarray(observation, dtype=np.float64).reshape(-1)
+        if self._flat_space is None:  # a copy: an env may hand out one array and overwrite it in place
+            return np.array(observation, dtype=np.float64).reshape(-1)
         return np.asarray(spaces.flatten(self._flat_space, observation), dtype=np.float64)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:

@@ -82,6 +82,32 @@ def test_mid_episode_reset_discards_partial_episode(cartpole_demo):
     assert info["koi"]["rewards"].shape == (len(observations),)
 
 
+class ReusesObservationArray(gym.ObservationWrapper):
+    """Returns the same float64 array every step, overwritten in place (some envs do)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (4,), dtype=np.float64)
+        self._buffer = np.zeros(4)
+
+    def observation(self, observation):
+        self._buffer[:] = observation
+        return self._buffer
+
+
+def test_episode_keeps_each_step_even_if_the_env_reuses_its_array(cartpole_demo):
+    env = KOIRewardWrapper(ReusesObservationArray(ContinuousCartPole(max_steps=60)), [cartpole_demo],
+                           reward_scale=1.0)
+    observation, _ = env.reset(seed=1)
+    copies, done = [], False
+    while not done:
+        observation, _, terminated, truncated, info = env.step(expert_action(observation))
+        copies.append(observation.copy())
+        done = terminated or truncated
+    expected = ot_rewards(np.array(copies), cartpole_demo.observations)
+    np.testing.assert_allclose(info["koi"]["raw_rewards"], expected.rewards, atol=1e-12)
+
+
 def test_check_env_passes(cartpole_demo):
     check_env(KOIRewardWrapper(ContinuousCartPole(max_steps=60), [cartpole_demo]), skip_render_check=True)
 
