@@ -308,6 +308,15 @@ def _iterate_in_place(u: np.ndarray, v: np.ndarray, a: np.ndarray, b: np.ndarray
     allocation: at ``T = 100`` the arithmetic is a few microseconds, as cheap as the calls.
     """
     problems, steps, width = k.shape
+    if problems == 1:  # one demo: 1-D dot products dispatch faster than stacked matmuls
+        u_1, v_1, b_1, k_1 = u[0], v[0], b[0], k[0]
+        kernel_t_u_1, kernel_v_1 = np.empty(width), np.empty(steps)
+        for _ in range(count):
+            np.dot(u_1, k_1, out=kernel_t_u_1)
+            np.divide(b_1, kernel_t_u_1, out=v_1)
+            np.dot(k_1, v_1, out=kernel_v_1)
+            np.divide(a, kernel_v_1, out=u_1)
+        return
     kernel_t_u, kernel_v = np.empty((problems, 1, width)), np.empty((problems, steps, 1))
     u_row, u_column, v_row, v_column = u[:, None, :], u[:, :, None], v[:, None, :], v[:, :, None]
     b_row, a_column = b[:, None, :], a[None, :, None]
