@@ -9,7 +9,7 @@ from koi_sb3.buffers import EpisodeRewardReplayBuffer
 from koi_sb3.demos import Demonstration, load_demos, save_demos
 from koi_sb3.features import Standardizer
 from koi_sb3.keystates import KeyStates, compute_key_states, koi_weights
-from koi_sb3.rewards import RewardScaler, best_demo_rewards, ot_rewards
+from koi_sb3.rewards import OTRewarder, RewardScaler, best_demo_rewards, ot_rewards
 from koi_sb3.wrapper import KOIRewardWrapper
 
 __version__ = "0.1.0"
@@ -20,6 +20,7 @@ __all__ = [
     "EpisodeRewardReplayBuffer",
     "KOIRewardWrapper",
     "KeyStates",
+    "OTRewarder",
     "RewardScaler",
     "Standardizer",
     "__version__",

@@ -29,6 +29,7 @@ import ot
 __all__ = [
     "DemoMatch",
     "OTResult",
+    "OTRewarder",
     "RewardScaler",
     "best_demo_rewards",
     "cosine_cost",
@@ -109,26 +110,39 @@ def cosine_cost(agent: np.ndarray, expert: np.ndarray) -> np.ndarray:
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
-    norms = np.linalg.norm(x, axis=1, keepdims=True)
+    norms = np.sqrt(np.einsum("ij,ij->i", x, x))[:, None]
+    if norms.all():
+        return x / norms
     return np.divide(x, norms, out=np.zeros_like(x), where=norms > 0)
 
 
 def _cosine_costs(agent: np.ndarray, experts: Sequence[np.ndarray]) -> tuple[np.ndarray, list[int]]:
     """:func:`cosine_cost` of one agent episode against D demos, in one ``(D, T, N_max)`` array.
 
-    The agent side is normalised once; demos shorter than ``N_max`` get zero cost on their
-    padded columns. Returns the costs and each demo's real length.
+    Demos shorter than ``N_max`` get zero cost on their padded columns. Returns the costs
+    and each demo's real length.
     """
-    agent_unit = _unit_rows(_check_features("agent", agent))
-    expert_units = []
+    return _costs_against(_unit_rows(_check_features("agent", agent)), _expert_units(experts))
+
+
+def _expert_units(experts: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Each demo's features, checked, with rows scaled to unit length."""
+    units: list[np.ndarray] = []
     for k, expert in enumerate(experts):
         expert = _check_features("expert" if len(experts) == 1 else f"experts[{k}]", expert)
-        if agent_unit.shape[1] != expert.shape[1]:
-            raise ValueError(
-                f"`agent` has {agent_unit.shape[1]} features per step but `expert` has {expert.shape[1]}: "
-                "they must be featurized the same way"
-            )
-        expert_units.append(_unit_rows(expert))
+        if units and expert.shape[1] != units[0].shape[1]:
+            raise ValueError(f"`experts[{k}]` has {expert.shape[1]} features per step but `experts[0]` has "
+                             f"{units[0].shape[1]}: they must be featurized the same way")
+        units.append(_unit_rows(expert))
+    return units
+
+
+def _costs_against(agent_unit: np.ndarray, expert_units: Sequence[np.ndarray]) -> tuple[np.ndarray, list[int]]:
+    if agent_unit.shape[1] != expert_units[0].shape[1]:
+        raise ValueError(
+            f"`agent` has {agent_unit.shape[1]} features per step but `expert` has {expert_units[0].shape[1]}: "
+            "they must be featurized the same way"
+        )
     widths = [len(e) for e in expert_units]
     costs = np.zeros((len(expert_units), len(agent_unit), max(widths)))
     for k, expert_unit in enumerate(expert_units):
@@ -147,7 +161,7 @@ def _check_weights(name: str, weights: np.ndarray | None, length: int) -> np.nda
     if not np.isfinite(array).all() or (array < 0).any():
         raise ValueError(f"`{name}` must be finite and non-negative")
     total = array.sum()
-    if not np.isclose(total, 1.0, atol=1e-6):
+    if not abs(total - 1.0) <= 1e-6:
         raise ValueError(f"`{name}` must sum to 1 (a probability distribution), got {total:.6g}")
     return array / total
 
@@ -285,12 +299,15 @@ def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, kerne
         u_start, v_start = u.copy(), v.copy()
         _iterate_in_place(u, v, agent_weights, b, k, block_end - iteration)
         finished = np.zeros(len(active), dtype=bool)
-        if not np.isfinite(u.sum() + v.sum()):
+        checks_error = (block_end - 1) % 10 == 0  # POT checks the error after iterations 0, 10, 20, ...
+        errors = _marginal_errors(u, v, b, k) if checks_error else None
+        # A non-finite u or v makes every error non-finite, so a finite error needs no other look.
+        if (errors is None or not np.isfinite(errors.sum())) and not np.isfinite(u.sum() + v.sum()):
             u, v, finished = _replay_with_checks(u_start, v_start, agent_weights[None, :], b, k, iteration, block_end)
+            errors = _marginal_errors(u, v, b, k) if checks_error else None
         iteration = block_end
-        if (iteration - 1) % 10 == 0:  # POT checks the error after iterations 0, 10, 20, ...
-            converged = np.linalg.norm(v * np.matmul(u[:, None, :], k)[:, 0, :] - b, axis=1) < stop_threshold
-            finished |= converged
+        if errors is not None:
+            finished |= errors < stop_threshold
         if finished.any():
             u_out[active[finished]], v_out[active[finished]] = u[finished], v[finished]
             keep = ~finished
@@ -299,6 +316,15 @@ def _sinkhorn_chunk(agent_weights: np.ndarray, expert_weights: np.ndarray, kerne
                 break
     u_out[active], v_out[active] = u, v
     return u_out, v_out
+
+
+def _marginal_errors(u: np.ndarray, v: np.ndarray, b: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """POT's stopping criterion per problem: ``||v * (K^T u) - b||``, ``(D,)``."""
+    if len(u) == 1:
+        residual = v[0] * np.dot(u[0], k[0]) - b[0]
+        return np.sqrt(np.dot(residual, residual))[None]
+    residual = v * np.matmul(u[:, None, :], k)[:, 0, :] - b
+    return np.sqrt(np.einsum("dn,dn->d", residual, residual))
 
 
 def _iterate_in_place(u: np.ndarray, v: np.ndarray, a: np.ndarray, b: np.ndarray, k: np.ndarray, count: int) -> None:
@@ -343,6 +369,69 @@ def _replay_with_checks(u: np.ndarray, v: np.ndarray, a: np.ndarray, b: np.ndarr
     return u, v, stopped
 
 
+class OTRewarder:
+    """OT rewards against fixed demonstrations; the demo with the highest summed reward wins.
+
+    As in the public ROT and KOI code, one OT problem is solved per demonstration
+    and the rewards of the best-matching one are kept (no averaging). The demo side
+    (features, marginals) is checked and prepared once, here; each call then solves the
+    problems with :func:`sinkhorn_batch`'s iterations, which give ``ot.sinkhorn``'s plans
+    (tested to 1e-10) at less overhead per iteration.
+
+    Args:
+        experts: D arrays of shape ``(N_k, d)``; lengths may differ.
+        expert_weights: D marginals ``(N_k,)`` (or None for uniform), or None for all uniform.
+        reg, max_iter, stop_threshold: Sinkhorn settings, as in :func:`ot_rewards`.
+
+    Raises:
+        ValueError: no demos, bad features or weights (the message names which).
+
+    Example:
+        >>> import numpy as np
+        >>> rng = np.random.default_rng(0)
+        >>> demos = [rng.normal(size=(10, 3)), rng.normal(size=(12, 3))]
+        >>> rewarder = OTRewarder(demos)
+        >>> match = rewarder(demos[1] + 0.01)  # agent features (T, d) -> DemoMatch
+        >>> match.demo_index, match.rewards.shape
+        (1, (12,))
+    """
+
+    def __init__(self, experts: Sequence[np.ndarray], expert_weights: Sequence[np.ndarray | None] | None = None, *,
+                 reg: float = 0.01, max_iter: int = 100, stop_threshold: float = 1e-9) -> None:
+        if len(experts) == 0:
+            raise ValueError("`experts` must hold at least one demonstration")
+        weights: Sequence[np.ndarray | None] = [None] * len(experts) if expert_weights is None else expert_weights
+        if len(weights) != len(experts):
+            raise ValueError(f"got {len(experts)} demonstrations but {len(weights)} expert weight arrays")
+        if reg <= 0 or max_iter < 1:
+            raise ValueError(f"`reg` must be > 0 and `max_iter` >= 1, got {reg} and {max_iter}")
+        self.reg, self.max_iter, self.stop_threshold = reg, max_iter, stop_threshold
+        self._expert_units = _expert_units(experts)
+        self.widths = [len(e) for e in self._expert_units]
+        self._nu = np.zeros((len(experts), max(self.widths)))  # (D, N_max): zero weight on padded columns
+        for k, (w, width) in enumerate(zip(weights, self.widths, strict=True)):
+            self._nu[k, :width] = _check_weights(f"expert_weights[{k}]", w, width)
+
+    def __call__(self, agent: np.ndarray) -> DemoMatch:
+        """The rewards of one agent episode ``(T, d)`` against the best-matching demo."""
+        cost, widths = _costs_against(_unit_rows(_check_features("agent", agent)), self._expert_units)
+        steps = cost.shape[1]
+        kernel = _kernel(cost, self.reg)
+        u, v = _sinkhorn_scalings(np.full(steps, 1.0 / steps), self._nu, kernel, widths, self.max_iter,
+                                  self.stop_threshold)
+        # reward_i = -sum_j u_i K_ij v_j C_ij: one product and one matrix-vector pass per demo; only
+        # the chosen demo's plan is formed.
+        rewards = -u * np.matmul(kernel * cost, v[:, :, None])[:, :, 0]
+        summed = rewards.sum(axis=1)
+        best = int(np.argmax(summed))
+        width = widths[best]
+        plan = u[best, :, None] * kernel[best, :, :width] * v[best, None, :width]
+        marginal_error = float(np.abs(plan.sum(axis=0) - self._nu[best, :width]).sum())
+        result = OTResult(rewards=rewards[best], plan=plan, cost=cost[best, :, :width].copy(),
+                          total_cost=float(-summed[best]), marginal_error=marginal_error)
+        return DemoMatch(rewards=rewards[best], demo_index=best, result=result, summed_rewards=summed)
+
+
 def best_demo_rewards(
     agent: np.ndarray,
     experts: Sequence[np.ndarray],
@@ -352,18 +441,11 @@ def best_demo_rewards(
     max_iter: int = 100,
     stop_threshold: float = 1e-9,
 ) -> DemoMatch:
-    """OT rewards against several demonstrations; the demo with the highest summed reward wins.
-
-    As in the public ROT and KOI code, one OT problem is solved per demonstration
-    and the rewards of the best-matching one are kept (no averaging). The problems are
-    solved by :func:`sinkhorn_batch`, which gives ``ot.sinkhorn``'s plans (tested to
-    1e-10) at less overhead per iteration.
+    """:class:`OTRewarder` for one episode: OT rewards against several demos, the best one wins.
 
     Args:
         agent: ``(T, d)`` agent features.
-        experts: D arrays of shape ``(N_k, d)``; lengths may differ.
-        expert_weights: D marginals ``(N_k,)`` (or None for uniform), or None for all uniform.
-        reg, max_iter, stop_threshold: Sinkhorn settings, as in :func:`ot_rewards`.
+        experts, expert_weights, reg, max_iter, stop_threshold: as in :class:`OTRewarder`.
 
     Example:
         >>> import numpy as np
@@ -372,31 +454,7 @@ def best_demo_rewards(
         >>> best_demo_rewards(demos[1], demos).demo_index
         1
     """
-    if len(experts) == 0:
-        raise ValueError("`experts` must hold at least one demonstration")
-    weights: Sequence[np.ndarray | None] = [None] * len(experts) if expert_weights is None else expert_weights
-    if len(weights) != len(experts):
-        raise ValueError(f"got {len(experts)} demonstrations but {len(weights)} expert weight arrays")
-    if reg <= 0 or max_iter < 1:
-        raise ValueError(f"`reg` must be > 0 and `max_iter` >= 1, got {reg} and {max_iter}")
-    cost, widths = _cosine_costs(agent, experts)
-    nu = np.zeros(cost.shape[::2])  # (D, N_max): zero weight on padded columns
-    for k, (w, width) in enumerate(zip(weights, widths, strict=True)):
-        nu[k, :width] = _check_weights(f"expert_weights[{k}]", w, width)
-    steps = cost.shape[1]
-    kernel = _kernel(cost, reg)
-    u, v = _sinkhorn_scalings(np.full(steps, 1.0 / steps), nu, kernel, widths, max_iter, stop_threshold)
-    # reward_i = -sum_j u_i K_ij v_j C_ij: one product and one matrix-vector pass per demo; only
-    # the chosen demo's plan is formed.
-    rewards = -u * np.matmul(kernel * cost, v[:, :, None])[:, :, 0]
-    summed = rewards.sum(axis=1)
-    best = int(np.argmax(summed))
-    width = widths[best]
-    plan = u[best, :, None] * kernel[best, :, :width] * v[best, None, :width]
-    marginal_error = float(np.abs(plan.sum(axis=0) - nu[best, :width]).sum())
-    result = OTResult(rewards=rewards[best], plan=plan, cost=cost[best, :, :width].copy(),
-                      total_cost=float(-summed[best]), marginal_error=marginal_error)
-    return DemoMatch(rewards=rewards[best], demo_index=best, result=result, summed_rewards=summed)
+    return OTRewarder(experts, expert_weights, reg=reg, max_iter=max_iter, stop_threshold=stop_threshold)(agent)
 
 
 class RewardScaler:

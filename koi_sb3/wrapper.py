@@ -30,7 +30,7 @@ from gymnasium import spaces
 
 from koi_sb3.demos import Demonstration
 from koi_sb3.features import Featurizer
-from koi_sb3.rewards import RewardScaler, best_demo_rewards
+from koi_sb3.rewards import OTRewarder, RewardScaler
 
 __all__ = ["KOIRewardWrapper"]
 
@@ -97,10 +97,11 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self.featurizer = featurizer
         self.expert_features = [self._featurize(np.asarray(d.observations)) for d in demos]
         self.expert_weights = list(expert_weights) if expert_weights is not None else [None] * len(demos)
+        # Demo features and marginals are checked here, not at the end of the first episode.
+        self.rewarder = OTRewarder(self.expert_features, self.expert_weights, reg=reg, max_iter=max_iter)
         self.scaler = reward_scale if isinstance(reward_scale, RewardScaler) else RewardScaler(
             fixed_scale=None if reward_scale is None else float(reward_scale))
         self.step_reward = step_reward
-        self.reg, self.max_iter = reg, max_iter
         self.info_key = info_key
         self._episode: list[np.ndarray] = []
 
@@ -129,8 +130,7 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
 
     def episode_rewards(self, observations: np.ndarray) -> dict[str, Any]:
         """OT rewards of one episode of flattened observations ``(T, d)`` (the states reached)."""
-        match = best_demo_rewards(self._featurize(observations), self.expert_features, self.expert_weights,
-                                  reg=self.reg, max_iter=self.max_iter)
+        match = self.rewarder(self._featurize(observations))
         scaled = self.scaler(match.rewards)
         return {
             "rewards": scaled.astype(np.float32),

@@ -2,7 +2,7 @@ import numpy as np
 import ot
 import pytest
 
-from koi_sb3.rewards import RewardScaler, best_demo_rewards, cosine_cost, ot_rewards
+from koi_sb3.rewards import OTRewarder, RewardScaler, best_demo_rewards, cosine_cost, ot_rewards
 
 
 def test_plan_marginals_equal_the_weights_when_converged():
@@ -100,6 +100,21 @@ def test_best_demo_keeps_highest_summed_reward():
     assert match.demo_index == 2
     assert match.summed_rewards.argmax() == 2
     np.testing.assert_allclose(match.rewards, ot_rewards(demos[2] + 0.01, demos[2]).rewards)
+
+
+def test_rewarder_prepared_once_gives_the_one_shot_rewards():
+    rng = np.random.default_rng(4)
+    demos = [rng.normal(size=(n, 6)) for n in (30, 25)]
+    weights = [rng.dirichlet(np.ones(n)) for n in (30, 25)]
+    rewarder = OTRewarder(demos, weights)
+    for _ in range(3):
+        agent = rng.normal(size=(40, 6))
+        one_shot = best_demo_rewards(agent, demos, weights)
+        np.testing.assert_array_equal(rewarder(agent).summed_rewards, one_shot.summed_rewards)
+    with pytest.raises(ValueError, match=r"`experts\[1\]` has 5 features per step but `experts\[0\]` has 6"):
+        OTRewarder([demos[0], rng.normal(size=(4, 5))])
+    with pytest.raises(ValueError, match="`agent` has 5 features per step but `expert` has 6"):
+        rewarder(rng.normal(size=(4, 5)))
 
 
 def test_best_demo_errors():

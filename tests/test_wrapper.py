@@ -143,6 +143,11 @@ def test_bad_inputs_are_named(cartpole_demo):
         KOIRewardWrapper(ContinuousCartPole(), [cartpole_demo], [None, None])
     with pytest.raises(ValueError, match="step_reward"):
         KOIRewardWrapper(ContinuousCartPole(), [cartpole_demo], step_reward="ot")  # type: ignore[arg-type]
+    length = len(cartpole_demo.observations)
+    with pytest.raises(ValueError, match=r"`expert_weights\[0\]` must sum to 1"):  # at construction, not episode end
+        KOIRewardWrapper(ContinuousCartPole(), [cartpole_demo], [np.full(length, 0.5)])
+    with pytest.raises(ValueError, match=r"`expert_weights\[0\]` must have shape"):
+        KOIRewardWrapper(ContinuousCartPole(), [cartpole_demo], [np.full(length - 1, 1 / (length - 1))])
 
 
 def make_wrapped(demo, max_steps):
