@@ -88,8 +88,12 @@ def bench_ot() -> list[dict[str, Any]]:
     return rows
 
 
-def bench_wrapper(episodes: int = 6, render: bool = False) -> dict[str, Any]:
-    """Steps/s of the bare env and of the wrapped one, alternating episodes of the same actions."""
+def bench_wrapper(episodes: int = 20, render: bool = False) -> dict[str, Any]:
+    """Steps/s of the bare env and of the wrapped one, alternating episodes of the same actions.
+
+    Also times the end-of-episode OT inside the wrapped episodes (cold caches included), so that
+    the overhead can be read as that time over the bare episode's, which varies less than the ratio.
+    """
     from koi_sb3.features import Standardizer
     from koi_sb3.keystates import InfoFlagSemantic, compute_key_states
     from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
@@ -103,6 +107,16 @@ def bench_wrapper(episodes: int = 6, render: bool = False) -> dict[str, Any]:
                                [keys.weights], featurizer=Standardizer.fit([demo.observations]))
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(150, 4))
+    ot_times: list[float] = []
+    episode_rewards = wrapped.episode_rewards
+
+    def timed_episode_rewards(observations: np.ndarray) -> dict[str, Any]:
+        start = time.perf_counter()
+        result = episode_rewards(observations)
+        ot_times.append(time.perf_counter() - start)
+        return result
+
+    wrapped.episode_rewards = timed_episode_rewards  # type: ignore[method-assign]
 
     def episode(env: Any) -> float:
         env.reset()
@@ -119,7 +133,9 @@ def bench_wrapper(episodes: int = 6, render: bool = False) -> dict[str, Any]:
         wrapped_times.append(episode(wrapped))
     bare_rate, wrapped_rate = 150 / np.median(bare_times), 150 / np.median(wrapped_times)
     return {"render": render, "bare_steps_per_s": bare_rate, "wrapped_steps_per_s": wrapped_rate,
-            "overhead": bare_rate / wrapped_rate - 1.0}
+            "overhead": bare_rate / wrapped_rate - 1.0, "bare_ms_per_episode": float(np.median(bare_times) * 1e3),
+            "ot_ms_per_episode": float(np.median(ot_times) * 1e3),
+            "ot_share_of_bare_episode": float(np.median(ot_times) / np.median(bare_times))}
 
 
 TRAIN_SNIPPET = """
@@ -154,7 +170,7 @@ print(json.dumps({"steps_per_s": steps / elapsed,
 """
 
 
-def bench_training(steps: int = 3000, repeats: int = 2) -> dict[str, Any]:
+def bench_training(steps: int = 3000, repeats: int = 3) -> dict[str, Any]:
     results: dict[str, list[dict[str, float]]] = {"ddpg": [], "koiddpg": [], "koiddpg_regulariser_off": []}
     for _ in range(repeats):
         for algorithm in results:
@@ -173,7 +189,7 @@ def main() -> None:
     start = time.time()
     ot_rows = bench_ot()
     wrapper = bench_wrapper()
-    wrapper_rendering = bench_wrapper(episodes=4, render=True)
+    wrapper_rendering = bench_wrapper(episodes=6, render=True)
     training = bench_training()
     payload = {
         "command": "python benchmarks/cost.py",
@@ -192,7 +208,9 @@ def main() -> None:
               f"{row['max_reward_difference']:9.1e}")
     for row in (wrapper, wrapper_rendering):
         print(f"env steps/s{' (rendering 84x84)' if row['render'] else ''}: bare {row['bare_steps_per_s']:.0f}, "
-              f"wrapped {row['wrapped_steps_per_s']:.0f}, overhead {row['overhead']:.1%}")
+              f"wrapped {row['wrapped_steps_per_s']:.0f}, overhead {row['overhead']:.1%} "
+              f"(OT {row['ot_ms_per_episode']:.2f} ms per episode, "
+              f"{row['ot_share_of_bare_episode']:.1%} of a bare one)")
     print(f"training env steps/s: DDPG {training['ddpg']['steps_per_s']:.1f}, "
           f"KOIDDPG {training['koiddpg']['steps_per_s']:.1f}, wall-time ratio {training['wall_time_ratio']:.2f} "
           f"(regulariser off: {training['wall_time_ratio_regulariser_off']:.2f}); "

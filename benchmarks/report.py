@@ -41,11 +41,13 @@ def cost_tables(data: dict[str, Any]) -> str:
     for row in data["ot"]:
         lines.append(f"| {row['T']} | {row['demos']} | {row['loop_ms']:.2f} | {row['ours_ms']:.2f} | "
                      f"{row['speedup']:.2f} | {row['max_reward_difference']:.1e} |")
-    lines += ["", "| env | bare steps/s | wrapped steps/s | overhead |", "|---|---|---|---|"]
+    lines += ["", "| env | bare steps/s | wrapped steps/s | overhead | OT per episode (ms) | OT / bare episode |",
+              "|---|---|---|---|---|---|"]
     for row in (data["wrapper"], data["wrapper_rendering"]):
         name = "drawer-open-v3, state obs" + (" + 84x84 render" if row["render"] else "")
         lines.append(f"| {name} | {row['bare_steps_per_s']:.0f} | {row['wrapped_steps_per_s']:.0f} | "
-                     f"{row['overhead']:.1%} |")
+                     f"{row['overhead']:.1%} | {row['ot_ms_per_episode']:.2f} | "
+                     f"{row['ot_share_of_bare_episode']:.1%} |")
     training = data["training"]
     lines += ["", "| algorithm | env steps/s | peak RSS (MiB) | wall time per step vs DDPG |", "|---|---|---|---|",
               f"| SB3 DDPG | {training['ddpg']['steps_per_s']:.1f} | {training['ddpg']['peak_rss_mib']:.0f} | 1.00 |",
