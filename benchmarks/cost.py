@@ -131,6 +131,8 @@ def bench_wrapper(episodes: int = 20, render: bool = False) -> dict[str, Any]:
     for _ in range(episodes):
         bare_times.append(episode(bare))
         wrapped_times.append(episode(wrapped))
+    bare.close()  # rendering contexts go before the interpreter's exit tears EGL down
+    wrapped.close()
     bare_rate, wrapped_rate = 150 / np.median(bare_times), 150 / np.median(wrapped_times)
     return {"render": render, "bare_steps_per_s": bare_rate, "wrapped_steps_per_s": wrapped_rate,
             "overhead": bare_rate / wrapped_rate - 1.0, "bare_ms_per_episode": float(np.median(bare_times) * 1e3),
