@@ -102,6 +102,13 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         self._cached_actions: np.ndarray | None = None  # (buffer_size, n_envs, action_dim), made on first use
         self._cache_valid = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # Buffers pickled before the action cache existed (a checkpoint being resumed) load with an empty one.
+        self.__dict__.update(state)
+        if "_cache_valid" not in state:
+            self._cached_actions = None
+            self._cache_valid = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+
     @property
     def num_ready(self) -> int:
         """How many transitions can be sampled (their rewards are written)."""

@@ -164,3 +164,22 @@ def test_cached_actions_are_computed_once_per_slot_and_forgotten_when_the_row_is
     buffer.clear_cached_actions()
     buffer.cached_actions(rows, envs, first_value)
     assert calls == [4, 1, 4]
+
+
+def test_a_buffer_pickled_without_the_action_cache_still_loads():
+    import pickle
+
+    buffer = EpisodeRewardReplayBuffer(12, BOX, ACTION, n_envs=2, n_steps=1, gamma=GAMMA)
+    feeder = EpisodeFeeder(buffer, [[3], [2]])
+    for _ in range(4):
+        feeder.step()
+    state = dict(buffer.__dict__)
+    del state["_cached_actions"], state["_cache_valid"]  # as saved by an earlier version
+    old = EpisodeRewardReplayBuffer.__new__(EpisodeRewardReplayBuffer)
+    old.__dict__.update(state)
+    loaded = pickle.loads(pickle.dumps(old))
+    feeder.buffer = loaded
+    feeder.step()
+    rows, envs = loaded.sample_slots(8)
+    np.testing.assert_array_equal(loaded.cached_actions(rows, envs, lambda o: o[:, :1])[:, 0],
+                                  loaded.observations[rows, envs, 0])
