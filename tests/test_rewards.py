@@ -151,6 +151,15 @@ def test_several_demos_match_a_loop_of_pot_calls(lengths):
     assert match.result.marginal_error == pytest.approx(loop[best].marginal_error, abs=1e-8)
 
 
+def test_long_episode_matches_pot():
+    rng = np.random.default_rng(8)
+    agent, expert = rng.normal(size=(300, 39)), rng.normal(size=(120, 39))
+    unit = lambda x: x / np.linalg.norm(x, axis=1, keepdims=True)  # noqa: E731
+    np.testing.assert_allclose(cosine_cost(agent, expert), np.clip(1 - unit(agent) @ unit(expert).T, 0, 2), atol=1e-12)
+    plan = ot.sinkhorn(np.full(300, 1 / 300), np.full(120, 1 / 120), cosine_cost(agent, expert), 0.01, numItermax=100)
+    np.testing.assert_allclose(best_demo_rewards(agent, [expert]).result.plan, plan, atol=1e-10, rtol=0)
+
+
 def test_kernels_split_into_cache_sized_chunks_give_the_same_rewards(monkeypatch):
     import koi_sb3.rewards as rewards_module
 
