@@ -179,7 +179,7 @@ def bench_training(steps: int = 3000, repeats: int = 3) -> dict[str, Any]:
             output = subprocess.run([sys.executable, "-c", TRAIN_SNIPPET, algorithm, str(steps)], check=True,
                                     capture_output=True, text=True, cwd=REPO).stdout
             results[algorithm].append(json.loads(output.strip().splitlines()[-1]))
-    summary = {name: {"steps_per_s": float(np.median([r["steps_per_s"] for r in runs])),
+    summary: dict[str, Any] = {name: {"steps_per_s": float(np.median([r["steps_per_s"] for r in runs])),
                       "peak_rss_mib": float(max(r["peak_rss_mib"] for r in runs))} for name, runs in results.items()}
     summary["wall_time_ratio"] = summary["ddpg"]["steps_per_s"] / summary["koiddpg"]["steps_per_s"]
     summary["wall_time_ratio_regulariser_off"] = (summary["ddpg"]["steps_per_s"]

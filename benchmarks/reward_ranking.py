@@ -32,7 +32,8 @@ def rollout(task: str, flag: str | None, move: bool, steps: int = 150) -> np.nda
 
     from koi_sb3.metaworld_env import make_metaworld_env
 
-    env, expert = make_metaworld_env(task, max_steps=steps), ENV_POLICY_MAP[task]()
+    expert_class: Any = ENV_POLICY_MAP[task]  # a concrete policy class; the map's type names the abstract base
+    env, expert = make_metaworld_env(task, max_steps=steps), expert_class()
     observation, _ = env.reset()
     states, holding = [], not move
     for _ in range(steps):

@@ -119,7 +119,7 @@ def main() -> None:
         return
 
     overrides = dict((key, parse_value(value)) for key, _, value in (s.partition("=") for s in args.settings))
-    jobs = []
+    jobs: list[dict[str, Any]] = []
     for task in args.tasks:
         for method in args.methods:
             label = f"{method}[{args.variant}]" if args.variant else method
@@ -127,13 +127,13 @@ def main() -> None:
                 config = {"task": task, "method": method, "seed": seed, "steps": args.steps,
                           "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "torch_threads": 1,
                           "checkpoint_every": max(args.steps // 4, 1000), **overrides}
-                jobs.append({"config": config, "run_dir": str(args.root / task / label / f"seed{seed}")})
+                jobs.append({"config": config, "run_dir": args.root / task / label / f"seed{seed}"})
     start = time.time()
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         futures = [pool.submit(run_one, job) for job in jobs]
         for future in as_completed(futures):
             print(f"[{time.time() - start:6.0f}s] finished {future.result()}", flush=True)
-    report([Path(job["run_dir"]) for job in jobs], args.steps, args.name, overrides, time.time() - start)
+    report([job["run_dir"] for job in jobs], args.steps, args.name, overrides, time.time() - start)
 
 
 def report(run_dirs: list[Path], steps: int, name: str, overrides: dict[str, Any], wall: float) -> None:
