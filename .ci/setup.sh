@@ -4,7 +4,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-if ! ldconfig -p | grep -q 'libEGL.so.1' || ! ldconfig -p | grep -q 'libGL.so.1'; then
+missing_gl=0
+for library in libEGL.so.1 libGL.so.1 libEGL_mesa.so.0; do  # libegl1, libgl1, libegl-mesa0
+  ldconfig -p | grep -q "$library" || missing_gl=1
+done
+if [ "$missing_gl" -eq 1 ]; then
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq
   $SUDO apt-get install -y -qq libegl1 libgl1 libegl-mesa0 >/dev/null
