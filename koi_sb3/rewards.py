@@ -106,7 +106,7 @@ def cosine_cost(agent: np.ndarray, expert: np.ndarray) -> np.ndarray:
         >>> cosine_cost(np.array([[1.0, 0.0]]), np.array([[1.0, 0.0], [0.0, 2.0], [-1.0, 0.0], [0.0, 0.0]]))
         array([[0., 1., 2., 1.]])
     """
-    return _cosine_costs(agent, [expert])[0][0]
+    return _costs_against(_unit_rows(_check_features("agent", agent)), _expert_units([expert]))[0]
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
@@ -114,15 +114,6 @@ def _unit_rows(x: np.ndarray) -> np.ndarray:
     if norms.all():
         return x / norms
     return np.divide(x, norms, out=np.zeros_like(x), where=norms > 0)
-
-
-def _cosine_costs(agent: np.ndarray, experts: Sequence[np.ndarray]) -> tuple[np.ndarray, list[int]]:
-    """:func:`cosine_cost` of one agent episode against D demos, in one ``(D, T, N_max)`` array.
-
-    Demos shorter than ``N_max`` get zero cost on their padded columns. Returns the costs
-    and each demo's real length.
-    """
-    return _costs_against(_unit_rows(_check_features("agent", agent)), _expert_units(experts))
 
 
 def _expert_units(experts: Sequence[np.ndarray]) -> list[np.ndarray]:
@@ -137,7 +128,11 @@ def _expert_units(experts: Sequence[np.ndarray]) -> list[np.ndarray]:
     return units
 
 
-def _costs_against(agent_unit: np.ndarray, expert_units: Sequence[np.ndarray]) -> tuple[np.ndarray, list[int]]:
+def _costs_against(agent_unit: np.ndarray, expert_units: Sequence[np.ndarray]) -> np.ndarray:
+    """Cosine costs ``(D, T, N_max)`` of unit agent rows against D demos' unit rows.
+
+    Demos shorter than ``N_max`` get zero cost on their padded columns.
+    """
     if agent_unit.shape[1] != expert_units[0].shape[1]:
         raise ValueError(
             f"`agent` has {agent_unit.shape[1]} features per step but `expert` has {expert_units[0].shape[1]}: "
@@ -149,7 +144,7 @@ def _costs_against(agent_unit: np.ndarray, expert_units: Sequence[np.ndarray]) -
         similarity = np.matmul(agent_unit, expert_unit.T, out=costs[k, :, : widths[k]])
         np.subtract(1.0, similarity, out=similarity)
         np.clip(similarity, 0.0, 2.0, out=similarity)
-    return costs, widths
+    return costs
 
 
 def _check_weights(name: str, weights: np.ndarray | None, length: int) -> np.ndarray:
@@ -414,7 +409,8 @@ class OTRewarder:
 
     def __call__(self, agent: np.ndarray) -> DemoMatch:
         """The rewards of one agent episode ``(T, d)`` against the best-matching demo."""
-        cost, widths = _costs_against(_unit_rows(_check_features("agent", agent)), self._expert_units)
+        cost = _costs_against(_unit_rows(_check_features("agent", agent)), self._expert_units)
+        widths = self.widths
         steps = cost.shape[1]
         kernel = _kernel(cost, self.reg)
         u, v = _sinkhorn_scalings(np.full(steps, 1.0 / steps), self._nu, kernel, widths, self.max_iter,

@@ -92,13 +92,10 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
                     f"demo {k} has {demo.observations.shape[1]} values per observation but the env's "
                     f"flattened observations have {obs_dim}"
                 )
-        if expert_weights is not None and len(expert_weights) != len(demos):
-            raise ValueError(f"got {len(demos)} demos but {len(expert_weights)} expert weight arrays")
         self.featurizer = featurizer
-        self.expert_features = [self._featurize(np.asarray(d.observations)) for d in demos]
-        self.expert_weights = list(expert_weights) if expert_weights is not None else [None] * len(demos)
         # Demo features and marginals are checked here, not at the end of the first episode.
-        self.rewarder = OTRewarder(self.expert_features, self.expert_weights, reg=reg, max_iter=max_iter)
+        self.rewarder = OTRewarder([self._featurize(np.asarray(d.observations)) for d in demos], expert_weights,
+                                   reg=reg, max_iter=max_iter)
         self.scaler = reward_scale if isinstance(reward_scale, RewardScaler) else RewardScaler(
             fixed_scale=None if reward_scale is None else float(reward_scale))
         self.step_reward = step_reward
