@@ -23,7 +23,9 @@ from koi_sb3.demos import Demonstration
 
 __all__ = [
     "PAPER_TASKS",
+    "ActionRepeat",
     "MetaWorldAdapter",
+    "RandomVariation",
     "available_tasks",
     "check_task",
     "import_metaworld",
@@ -96,6 +98,58 @@ class MetaWorldAdapter(gym.Wrapper[Any, Any, Any, Any]):
         return None if frame is None else np.ascontiguousarray(frame[::-1])
 
 
+class ActionRepeat(gym.Wrapper[Any, Any, Any, Any]):
+    """Repeat each agent action ``repeat`` times (the public code's action repeat 2).
+
+    Rewards are summed; the episode ends early if the simulator terminates or truncates;
+    the observation and info are the last simulator step's (so success is read there).
+
+    Example:
+        >>> env = ActionRepeat(gym.make("Pendulum-v1", max_episode_steps=10), 2)
+        >>> _ = env.reset(seed=0)
+        >>> sum(1 for _ in iter(lambda: env.step(env.action_space.sample())[3], True))  # 10 steps / 2
+        4
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], repeat: int) -> None:
+        if repeat < 1:
+            raise ValueError(f"`action_repeat` must be >= 1, got {repeat}")
+        super().__init__(env)
+        self.repeat = repeat
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        total = 0.0
+        for _ in range(self.repeat):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            total += float(reward)
+            if terminated or truncated:
+                break
+        return observation, total, terminated, truncated, info
+
+
+class RandomVariation(gym.Wrapper[Any, Any, Any, Any]):
+    """A new Meta-World task variation (object and goal positions) at every reset.
+
+    As the public code's ``random.choice(ml1.train_tasks)`` then ``set_task``; the choice
+    comes from this wrapper's own generator (``seed``), so a training env and an
+    evaluation env with different seeds see different sequences of variations.
+    The variation in use is ``info["task_variation"]`` after each reset.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], tasks: list[Any], seed: int) -> None:
+        super().__init__(env)
+        self.tasks = tasks
+        self.rng = np.random.default_rng(seed)
+        self.variation = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        self.variation = int(self.rng.integers(len(self.tasks)))
+        unwrapped: Any = self.env.unwrapped
+        unwrapped.set_task(self.tasks[self.variation])
+        observation, info = self.env.reset(seed=seed, options=options)
+        return observation, {**info, "task_variation": self.variation}
+
+
 def make_metaworld_env(
     task: str,
     seed: int = 0,
@@ -105,6 +159,8 @@ def make_metaworld_env(
     image_size: int = 84,
     camera: str = "corner2",
     task_variation: int | None = 0,
+    action_repeat: int = 1,
+    variation_seed: int | None = None,
 ) -> gym.Env[Any, Any]:
     """A Meta-World MT1 env with 39-value state observations.
 
@@ -112,34 +168,45 @@ def make_metaworld_env(
         task: a Meta-World v3 task name, e.g. ``"drawer-open-v3"``.
         seed: the task seed: it fixes the 50 variations (object and goal positions).
         max_steps: agent steps per episode (150 in the public KOI code); truncates.
+            With ``action_repeat`` k the simulator runs ``k * max_steps`` steps.
         render: create a renderer (``render()`` returns ``(image_size, image_size, 3)`` uint8).
         image_size: frame side in pixels (84 in the paper).
         camera: Meta-World camera name.
-        task_variation: keep this variation (0..49) at every reset, as a one-demo
-            imitation setup needs; None samples a random variation at each reset.
+        task_variation: keep this variation (0..49) at every reset (the fixed-variation
+            protocol); None samples a random variation at each reset (the paper's protocol).
+        action_repeat: simulator steps per agent action (the public code: 2).
+        variation_seed: seed of the variation sampler when ``task_variation`` is None
+            (``seed`` when None); give training and evaluation envs different ones.
     """
     RandomTaskSelectWrapper = import_metaworld().wrappers.RandomTaskSelectWrapper  # also registers the env ids
     check_task(task)
     if max_steps < 1:
         raise ValueError(f"`max_steps` must be >= 1, got {max_steps}")
-    kwargs: dict[str, Any] = {"env_name": task, "seed": seed, "max_episode_steps": max_steps}
+    if action_repeat < 1:
+        raise ValueError(f"`action_repeat` must be >= 1, got {action_repeat}")
+    sim_steps = max_steps * action_repeat
+    kwargs: dict[str, Any] = {"env_name": task, "seed": seed, "max_episode_steps": sim_steps}
     if render:
         kwargs.update(render_mode="rgb_array", camera_name=camera, width=image_size, height=image_size)
     env = gym.make("Meta-World/MT1", **kwargs)
     unwrapped: Any = env.unwrapped
-    unwrapped.max_path_length = max(max_steps, 1)
+    unwrapped.max_path_length = sim_steps
     if render:
         # Shadows and multisampling are most of the CPU render cost (about 110 ms -> 15 ms a frame).
         unwrapped.model.vis.quality.shadowsize = 0
         unwrapped.model.vis.quality.offsamples = 0
-    if task_variation is not None:
-        selector: Any = env
-        while not isinstance(selector, RandomTaskSelectWrapper):
-            selector = selector.env
+    selector: Any = env
+    while not isinstance(selector, RandomTaskSelectWrapper):
+        selector = selector.env
+    selector.toggle_sample_tasks_on_reset(False)
+    if task_variation is None:
+        env = RandomVariation(env, selector.tasks, seed if variation_seed is None else variation_seed)
+    else:
         if not 0 <= task_variation < len(selector.tasks):
             raise ValueError(f"`task_variation` must be in [0, {len(selector.tasks) - 1}], got {task_variation}")
-        selector.toggle_sample_tasks_on_reset(False)
         unwrapped.set_task(selector.tasks[task_variation])
+    if action_repeat > 1:
+        env = ActionRepeat(env, action_repeat)
     return MetaWorldAdapter(env)
 
 
@@ -153,15 +220,17 @@ def record_expert_demo(
     render: bool = True,
     image_size: int = 84,
     camera: str = "corner2",
+    action_repeat: int = 1,
 ) -> Demonstration | None:
     """Roll out Meta-World's scripted expert once; None if it does not succeed.
 
-    Actions are clipped to the action space. The episode is cut ``success_margin``
+    Actions are clipped to the action space; with ``action_repeat`` k each agent action
+    runs k simulator steps (record demos with the training env's repeat). The episode is cut ``success_margin``
     steps after the first success (some experts drift away after success).
     Infos keep ``success``, ``grasp_success`` and ``near_object`` per step.
     """
     env = make_metaworld_env(task, seed, max_steps=max_steps, render=render, image_size=image_size,
-                             camera=camera, task_variation=task_variation)
+                             camera=camera, task_variation=task_variation, action_repeat=action_repeat)
     policy_class: Any = import_metaworld().policies.ENV_POLICY_MAP[task]
     policy = policy_class()
     action_space = env.action_space

@@ -1,0 +1,49 @@
+"""The Meta-World env under both protocols: action repeat and task variations."""
+
+import numpy as np
+
+from koi_sb3.config import config_for_protocol
+from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
+from koi_sb3.pipeline import make_task_env
+
+
+def run_episode(env):
+    env.reset()
+    steps, done = 0, False
+    while not done:
+        _, _, terminated, truncated, info = env.step(np.zeros(env.action_space.shape))
+        steps, done = steps + 1, terminated or truncated
+    return steps, info
+
+
+def test_action_repeat_counts_agent_and_simulator_steps():
+    env = make_metaworld_env("drawer-open-v3", max_steps=12, action_repeat=2)
+    steps, info = run_episode(env)
+    assert steps == 12 and env.unwrapped.curr_path_length == 24
+    assert "is_success" in info
+    single = make_metaworld_env("drawer-open-v3", max_steps=12)
+    assert run_episode(single)[0] == 12 and single.unwrapped.curr_path_length == 12
+
+
+def test_paper_protocol_picks_a_new_variation_at_each_reset():
+    config = config_for_protocol("paper", task="drawer-open-v3", max_episode_steps=5)
+    env = make_task_env(config)
+    variations, goals = [], []
+    for _ in range(6):
+        observation, info = env.reset()
+        variations.append(info["task_variation"])
+        goals.append(tuple(np.round(observation[-3:], 4)))
+    assert len(set(variations)) > 1 and len(set(goals)) > 1
+    # Evaluation draws its own sequence, and the same seed repeats it.
+    assert [make_task_env(config, evaluation=True).reset()[1]["task_variation"] for _ in range(2)] == \
+        [make_task_env(config, evaluation=True).reset()[1]["task_variation"]] * 2
+    fixed = make_task_env(config_for_protocol("fixed-variation", task="drawer-open-v3", max_episode_steps=5))
+    first = fixed.reset()[0]
+    assert np.array_equal(first, fixed.reset()[0])
+
+
+def test_expert_demo_with_action_repeat_is_half_as_long():
+    once = record_expert_demo("drawer-open-v3", max_steps=150, render=False)
+    twice = record_expert_demo("drawer-open-v3", max_steps=150, render=False, action_repeat=2)
+    assert once is not None and twice is not None
+    assert twice.num_steps < 0.7 * once.num_steps
