@@ -16,6 +16,7 @@ Example:
     >>> import gymnasium as gym, numpy as np
     >>> from koi_sb3 import KOIRewardWrapper
     >>> from koi_sb3.demos import Demonstration
+from koi_sb3.networks import KOIPolicy
     >>> demo = Demonstration(np.zeros((11, 3)) + 0.5, np.zeros((10, 1)))
     >>> env = KOIRewardWrapper(gym.make("Pendulum-v1", max_episode_steps=10), [demo])
     >>> model = KOIDDPG("MlpPolicy", env, demos=[demo], learning_starts=10, batch_size=8, seed=0)
@@ -26,6 +27,7 @@ Example:
 from __future__ import annotations
 
 import copy
+import functools
 from collections import deque
 from collections.abc import Sequence
 from typing import Any, Literal, TypeVar
@@ -35,18 +37,55 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DDPG
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
 from koi_sb3.buffers import EpisodeRewardReplayBuffer
 from koi_sb3.demos import Demonstration
+from koi_sb3.networks import KOIPolicy
 
-__all__ = ["BC_WEIGHT_MODES", "KOIDDPG"]
+__all__ = ["BC_WEIGHT_MODES", "KOIDDPG", "concatenate_samples", "discounted_returns", "straight_through_clamp"]
 
 BCWeightMode = Literal["qfilter", "constant", "linear", "off"]
 BC_WEIGHT_MODES: tuple[str, ...] = ("qfilter", "constant", "linear", "off")
 SelfKOIDDPG = TypeVar("SelfKOIDDPG", bound="KOIDDPG")
+
+
+def straight_through_clamp(actions: th.Tensor, low: float = -1.0, high: float = 1.0) -> th.Tensor:
+    """``actions`` clamped to ``[low, high]`` in the forward pass, the identity in the backward pass.
+
+    The public code (DrQ-v2's ``TruncatedNormal.sample``) clamps sampled actions this way, so
+    the actor still gets a Q gradient on dimensions that the noise pushed out of range.
+
+    Example:
+        >>> x = th.tensor([0.5, 1.5], requires_grad=True)
+        >>> y = straight_through_clamp(x); y.sum().backward()
+        >>> y.tolist(), x.grad.tolist()
+        ([0.5, 1.0], [1.0, 1.0])
+    """
+    return actions + (actions.clamp(low, high) - actions).detach()
+
+
+def concatenate_samples(first: ReplayBufferSamples, second: ReplayBufferSamples) -> ReplayBufferSamples:
+    """Two batches of transitions as one, row-wise (fields that are None in either stay None)."""
+    fields: Any = (None if a is None or b is None else th.cat([a, b]) for a, b in zip(first, second, strict=True))
+    return ReplayBufferSamples(*fields)
+
+
+def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """``(T,)`` discounted returns to the end of an episode: ``G_t = r_t + gamma G_{t+1}``, ``G_T = 0``.
+
+    Example:
+        >>> discounted_returns(np.array([-1.0, -1.0, -1.0]), 0.5).tolist()
+        [-1.75, -1.5, -1.0]
+    """
+    returns = np.zeros(len(rewards), dtype=np.float64)
+    running = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        running = float(rewards[t]) + gamma * running
+        returns[t] = running
+    return returns
 
 
 class KOIDDPG(DDPG):
@@ -75,6 +114,15 @@ class KOIDDPG(DDPG):
         critic_warmup_steps: env steps after ``learning_starts`` during which only the critic
             is updated, so that the Q-filter compares values the critic has learned rather
             than a random critic's (not in the paper; 0 updates both from the start).
+        target_policy_noise, target_noise_clip: the critic target's next action is
+            ``clip(pi_target(s') + clip(N(0, noise), -clip, clip), -1, 1)`` (target-policy
+            smoothing; the public code's 0.1 and 0.3; SB3's DDPG turns it off with clip 0).
+        diagnostics_every: env steps between the ``diag/*`` records (see :meth:`diagnostics`);
+            0 turns them off.
+        demo_batch_fraction: share of every update's batch drawn from the demos' own
+            transitions, rewarded as the OT reward gives a demo against itself (RLPD's
+            symmetric sampling; not in the public code, which has 0). Needs the env's
+            :meth:`koi_sb3.KOIRewardWrapper.demo_rewards`.
         success_bonus: added to each step's reward in a successful episode.
         reward_info_key: the info key with the episode's rewards (see the buffer); None
             lets the learner write rewards itself.
@@ -85,6 +133,8 @@ class KOIDDPG(DDPG):
         the paper's 1024) and two Q heads with a min target (the public code); pass
         ``{"net_arch": [1024, 1024]}`` for the paper's size.
     """
+
+    policy_aliases = {**DDPG.policy_aliases, "MlpPolicy": KOIPolicy}  # noqa: RUF012 (SB3's convention)
 
     def __init__(
         self,
@@ -101,6 +151,10 @@ class KOIDDPG(DDPG):
         actor_noise_std: float | None = None,
         random_warmup: bool = False,
         critic_warmup_steps: int = 0,
+        target_policy_noise: float = 0.1,
+        target_noise_clip: float = 0.3,
+        diagnostics_every: int = 5000,
+        demo_batch_fraction: float = 0.0,
         success_bonus: float = 0.0,
         reward_info_key: str | None = "koi",
         learning_rate: float | Schedule = 1e-4,
@@ -132,6 +186,13 @@ class KOIDDPG(DDPG):
             raise ValueError(f"`critic_warmup_steps` must be >= 0, got {critic_warmup_steps}")
         if exploration_std < 0:
             raise ValueError(f"`exploration_std` must be >= 0, got {exploration_std}")
+        if target_policy_noise < 0 or target_noise_clip < 0:
+            raise ValueError(f"`target_policy_noise` and `target_noise_clip` must be >= 0, got "
+                             f"{target_policy_noise} and {target_noise_clip}")
+        if not 0.0 <= demo_batch_fraction < 1.0:
+            raise ValueError(f"`demo_batch_fraction` must be in [0, 1), got {demo_batch_fraction}")
+        if diagnostics_every < 0:
+            raise ValueError(f"`diagnostics_every` must be >= 0, got {diagnostics_every}")
         policy_kwargs = {"net_arch": [256, 256], "n_critics": 2, **(policy_kwargs or {})}
         super().__init__(
             policy, env, learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,
@@ -151,6 +212,14 @@ class KOIDDPG(DDPG):
         self.actor_noise_std = exploration_std if actor_noise_std is None else actor_noise_std
         self.random_warmup = random_warmup
         self.critic_warmup_steps = critic_warmup_steps
+        # DDPG's __init__ sets both to 0 (no smoothing); TD3's train() reads them.
+        self.target_policy_noise = target_policy_noise
+        self.target_noise_clip = target_noise_clip
+        self.diagnostics_every = diagnostics_every
+        self._next_diagnostics = diagnostics_every
+        self.demo_batch_fraction = demo_batch_fraction
+        self._demo_transitions: ReplayBufferSamples | None = None
+        self._demo_transitions_scale: float | None = None
         self._pending_demos = list(demos)
         if _init_setup_model:
             self._setup_model()
@@ -171,6 +240,7 @@ class KOIDDPG(DDPG):
         obs_dim = int(np.prod(self.observation_space.shape or (0,)))
         act_dim = int(np.prod(self.action_space.shape))
         self.demo_observations = th.zeros((0, obs_dim), device=self.device)
+        self.demo_states = th.zeros((0, obs_dim), device=self.device)  # every state, the last ones too
         self.demo_actions = th.zeros((0, act_dim), device=self.device)
         self.ot_episode_rewards: deque[float] = deque(maxlen=100)
         self.chosen_demos: deque[int] = deque(maxlen=100)
@@ -181,12 +251,13 @@ class KOIDDPG(DDPG):
 
     def _excluded_save_params(self) -> list[str]:
         # Demos and the BC actor travel as torch state (below), never inside the pickled data.
-        return [*super()._excluded_save_params(), "bc_actor", "demo_observations", "demo_actions",
-                "_pending_demos", "ot_episode_rewards", "chosen_demos"]
+        return [*super()._excluded_save_params(), "bc_actor", "demo_observations", "demo_actions", "demo_states",
+                "_pending_demos", "ot_episode_rewards", "chosen_demos", "_demo_transitions",
+                "_demo_transitions_scale"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
-        return [*state_dicts, "bc_actor"], [*variables, "demo_observations", "demo_actions"]
+        return [*state_dicts, "bc_actor"], [*variables, "demo_observations", "demo_actions", "demo_states"]
 
     def set_demos(self, demos: Sequence[Demonstration]) -> None:
         """Use these demonstrations' (observation, action) pairs for BC and the regulariser."""
@@ -204,6 +275,9 @@ class KOIDDPG(DDPG):
             observations.append(obs)
             actions.append(self.policy.scale_action(act))
         self.demo_observations = th.as_tensor(np.concatenate(observations), device=self.device)
+        self.demo_states = th.as_tensor(np.concatenate([np.asarray(d.observations, dtype=np.float32).reshape(
+            d.num_states, -1) for d in demos]), device=self.device)
+        self._demo_transitions = None
         self.demo_actions = th.as_tensor(np.concatenate(actions), dtype=th.float32, device=self.device)
 
     # ---- behaviour cloning ----------------------------------------------------------------------
@@ -298,7 +372,8 @@ class KOIDDPG(DDPG):
         """``-(1 - lam) Q(s, a) + alpha lam L_BC(s_d, a_d)`` on a replay batch of observations.
 
         As in the public code, ``a = clip(pi(s) + clip(N(0, std), -0.3, 0.3), -1, 1)`` is a
-        sampled action (std = ``actor_noise_std``; 0 gives DDPG's ``a = pi(s)``); the demo
+        sampled action (std = ``actor_noise_std``; 0 gives DDPG's ``a = pi(s)``), and the clip
+        is straight-through: the Q gradient reaches ``pi`` where the noise left [-1, 1]; the demo
         batch is as large as the replay batch, drawn with replacement. ``bc_actions``:
         ``pi_bc(s)`` for the Q-filter, if known.
         """
@@ -315,7 +390,7 @@ class KOIDDPG(DDPG):
             actions = self.actor(observations)
         if self.actor_noise_std > 0:
             noise = (th.randn_like(actions) * self.actor_noise_std).clamp(-0.3, 0.3)
-            actions = (actions + noise).clamp(-1.0, 1.0)
+            actions = straight_through_clamp(actions + noise)
         q_policy = self._q(observations, actions)
         lam = self.bc_weight(observations, q_policy, bc_actions)
         loss = -(1.0 - lam) * q_policy.mean()
@@ -326,6 +401,14 @@ class KOIDDPG(DDPG):
             stats["bc_loss"] = bc_loss.item()
         return loss, stats
 
+    def target_actions(self, next_observations: th.Tensor) -> th.Tensor:
+        """The critic target's next actions, ``clip(pi_target(s') + clip(N(0, noise), -c, c), -1, 1)``."""
+        actions = self.actor_target(next_observations)
+        if self.target_policy_noise > 0 and self.target_noise_clip > 0:
+            noise = th.randn_like(actions) * self.target_policy_noise
+            actions = actions + noise.clamp(-self.target_noise_clip, self.target_noise_clip)
+        return actions.clamp(-1.0, 1.0)
+
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
         if self.replay_buffer.num_ready == 0:
@@ -335,13 +418,17 @@ class KOIDDPG(DDPG):
         actor_losses, critic_losses, stats_log = [], [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
-            rows, env_indices = self.replay_buffer.sample_slots(batch_size)
+            demo_data = self._demo_batch(batch_size)
+            replay_rows = batch_size - (0 if demo_data is None else demo_data.observations.shape[0])
+            rows, env_indices = self.replay_buffer.sample_slots(replay_rows)
             replay_data = self.replay_buffer.samples_at(rows, env_indices, env=self._vec_normalize_env)
+            bc_actions = self._bc_actions_at(rows, env_indices)
+            if demo_data is not None:
+                replay_data = concatenate_samples(replay_data, demo_data)
+                bc_actions = None if bc_actions is None else th.cat([bc_actions, self._demo_bc_actions(demo_data)])
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
             with th.no_grad():
-                noise = replay_data.actions.clone().data.normal_(0, self.target_policy_noise)
-                noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
-                next_actions = (self.actor_target(replay_data.next_observations) + noise).clamp(-1, 1)
+                next_actions = self.target_actions(replay_data.next_observations)
                 next_q_values = th.cat(self.critic_target(replay_data.next_observations, next_actions), dim=1)
                 next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
                 target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
@@ -358,7 +445,7 @@ class KOIDDPG(DDPG):
                 # The critic's weights get no gradient from the actor loss (SB3 computes and then
                 # discards it); freezing them skips that part of the backward pass.
                 self.critic.requires_grad_(False)
-                actor_loss, stats = self.actor_loss(replay_data.observations, self._bc_actions_at(rows, env_indices))
+                actor_loss, stats = self.actor_loss(replay_data.observations, bc_actions)
                 actor_losses.append(actor_loss.item())
                 stats_log.append(stats)
                 self.actor.optimizer.zero_grad()
@@ -371,12 +458,122 @@ class KOIDDPG(DDPG):
             polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
             polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
 
+        if self.diagnostics_every and self.num_timesteps >= self._next_diagnostics:
+            self._next_diagnostics = (self.num_timesteps // self.diagnostics_every + 1) * self.diagnostics_every
+            for key, value in self.diagnostics().items():
+                self.logger.record(f"diag/{key}", value)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/critic_loss", np.mean(critic_losses))
         if actor_losses:
             self.logger.record("train/actor_loss", np.mean(actor_losses))
             for key in sorted({key for stats in stats_log for key in stats}):
                 self.logger.record(f"train/{key}", np.mean([s[key] for s in stats_log if key in s]))
+
+    def diagnostics(self, episodes: int = 10) -> dict[str, float]:
+        """What the critic believes against what happened, on the last finished episodes.
+
+        Keys (logged as ``diag/<key>`` every ``diagnostics_every`` env steps):
+
+        * ``q_data``: Q(s, a) of the actions taken; ``mc_return``: the discounted return
+          those steps actually got (to the episode's end). With rewards <= 0 and a critic
+          that bootstraps past time limits, ``q_data - mc_return`` > 0 is overestimation
+          (a lower bound on it): ``overestimation`` is that gap.
+        * ``q_policy``, ``q_bc``: Q at the policy's and the frozen BC policy's actions;
+          ``frac_policy_preferred``: the fraction of those states where Q(s, pi) > Q(s, pi_bc)
+          (the Q-filter's ``lam`` is one minus it).
+        * ``demo_mse``: the actor's squared error on the demo actions; ``reward_scale``: the
+          OT reward scale of the (first) env, when it has one.
+
+        Example:
+            >>> model.diagnostics()["demo_mse"] >= 0  # doctest: +SKIP
+            True
+        """
+        assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
+        stats: dict[str, float] = {}
+        if len(self.demo_observations):
+            stats["demo_mse"] = self.demo_mse()
+        scale = self._reward_scale()
+        if scale is not None:
+            stats["reward_scale"] = scale
+        recent = self.replay_buffer.recent_episodes(episodes)
+        if not recent:
+            return stats
+        observations, actions, returns = [], [], []
+        for episode in recent:
+            columns = np.full(len(episode.rows), episode.env_index)
+            rewards = self.replay_buffer.rewards[episode.rows, columns].astype(np.float64)
+            returns.append(discounted_returns(rewards, self.gamma))
+            observations.append(self.replay_buffer.observations[episode.rows, columns])
+            actions.append(self.replay_buffer.actions[episode.rows, columns])
+        obs = th.as_tensor(np.concatenate(observations), dtype=th.float32, device=self.device)
+        taken = th.as_tensor(np.concatenate(actions), dtype=th.float32, device=self.device)
+        with th.no_grad():
+            q_data = self._q(obs, taken)
+            q_policy = self._q(obs, self.actor(obs))
+            q_bc = self._q(obs, self.bc_actor(obs))
+        mc_return = float(np.concatenate(returns).mean())
+        stats.update(q_data=float(q_data.mean()), mc_return=mc_return, overestimation=float(q_data.mean()) - mc_return,
+                     q_policy=float(q_policy.mean()), q_bc=float(q_bc.mean()),
+                     frac_policy_preferred=float((q_policy > q_bc).float().mean()))
+        return stats
+
+    def _reward_scale(self) -> float | None:
+        try:
+            scaler = self.get_env().get_attr("scaler", [0])[0]  # type: ignore[union-attr]
+        except (AttributeError, IndexError):
+            return None
+        return None if scaler.scale is None else float(scaler.scale)
+
+    def _demo_batch(self, batch_size: int) -> ReplayBufferSamples | None:
+        """``round(batch_size * demo_batch_fraction)`` demo transitions with n-step returns, or None."""
+        count = round(batch_size * self.demo_batch_fraction)
+        if count == 0 or len(self.demo_states) == 0:
+            return None
+        scale = self._reward_scale()
+        if scale is None:
+            return None
+        if self._demo_transitions is None or self._demo_transitions_scale != scale:
+            self._demo_transitions = self._build_demo_transitions()
+            self._demo_transitions_scale = scale
+        index = th.randint(self._demo_transitions.observations.shape[0], (count,), device=self.device)
+        fields: Any = (None if field is None else field[index] for field in self._demo_transitions)
+        return ReplayBufferSamples(*fields)
+
+    def _build_demo_transitions(self) -> ReplayBufferSamples:
+        """Every demo step as a transition: n-step return of its self-matched OT reward, bootstrapped at the end.
+
+        A demo ends where it was cut (success plus a margin), not where the task ends, so its
+        last state is bootstrapped like a time limit, never treated as terminal.
+        """
+        env = self.get_env()
+        assert env is not None
+        rewards_per_demo = env.env_method("demo_rewards", indices=[0])[0]
+        bonus = self.replay_buffer_kwargs.get("success_bonus", 0.0)  # demos are successful episodes
+        n, gamma = self.replay_buffer_kwargs["n_steps"], self.gamma
+        observations, next_observations, returns, discounts = [], [], [], []
+        start = 0
+        demo_obs = self.demo_states.cpu().numpy()
+        for rewards in rewards_per_demo:
+            steps = len(rewards)
+            states = demo_obs[start:start + steps + 1]
+            start += steps + 1
+            rewards = np.asarray(rewards, dtype=np.float64) + bonus
+            for t in range(steps):
+                horizon = min(n, steps - t)
+                returns.append(float(np.sum(rewards[t:t + horizon] * gamma ** np.arange(horizon))))
+                discounts.append(gamma**horizon)
+                observations.append(states[t])
+                next_observations.append(states[t + horizon])
+        as_tensor = functools.partial(th.as_tensor, dtype=th.float32, device=self.device)
+        count = len(observations)
+        return ReplayBufferSamples(
+            observations=as_tensor(np.stack(observations)), actions=self.demo_actions.clone(),
+            next_observations=as_tensor(np.stack(next_observations)), dones=th.zeros((count, 1), device=self.device),
+            rewards=as_tensor(np.asarray(returns)[:, None]), discounts=as_tensor(np.asarray(discounts)[:, None]))
+
+    def _demo_bc_actions(self, demo_data: ReplayBufferSamples) -> th.Tensor:
+        with th.no_grad():
+            return self.bc_actor(demo_data.observations)
 
     def _bc_actions_at(self, rows: np.ndarray, env_indices: np.ndarray) -> th.Tensor | None:
         """``pi_bc(s)`` of sampled slots for the Q-filter, each slot's computed once (pi_bc is frozen).

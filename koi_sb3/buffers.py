@@ -24,6 +24,7 @@ Example:
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -99,6 +100,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         self.ready = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         self._open_rows: list[list[int]] = [[] for _ in range(self.n_envs)]
         self._finished: list[FinishedEpisode] = []
+        self._recent: deque[FinishedEpisode] = deque(maxlen=20)  # rewarded episodes, for diagnostics
         self._cached_actions: np.ndarray | None = None  # (buffer_size, n_envs, action_dim), made on first use
         self._cache_valid = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
 
@@ -108,6 +110,8 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         if "_cache_valid" not in state:
             self._cached_actions = None
             self._cache_valid = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        if "_recent" not in state:
+            self._recent = deque(maxlen=20)
 
     @property
     def num_ready(self) -> int:
@@ -172,6 +176,12 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             rewards = rewards + np.float32(self.success_bonus)
         self.rewards[episode.rows, episode.env_index] = rewards
         self.ready[episode.rows, episode.env_index] = True
+        self._recent.append(episode)
+
+    def recent_episodes(self, count: int = 10) -> list[FinishedEpisode]:
+        """The last ``count`` episodes whose rewards were written and whose rows are all still stored."""
+        alive = [e for e in self._recent if self.ready[e.rows, e.env_index].all()]
+        return alive[-count:]
 
     def discard_open_episodes(self) -> None:
         """Forget episodes in progress (their envs were reset); their slots stay unsampleable."""
@@ -182,6 +192,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         self.ready = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         self.discard_open_episodes()
         self._finished = []
+        self._recent.clear()
         self.clear_cached_actions()
 
     def cached_actions(self, rows: np.ndarray, env_indices: np.ndarray,

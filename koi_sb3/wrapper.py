@@ -101,6 +101,7 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self.step_reward = step_reward
         self.info_key = info_key
         self._episode: list[np.ndarray] = []
+        self._demo_states = [np.asarray(d.observations[1:], dtype=np.float64).reshape(d.num_steps, -1) for d in demos]
 
     def _featurize(self, observations: np.ndarray) -> np.ndarray:
         observations = np.asarray(observations, dtype=np.float64)
@@ -136,3 +137,14 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
             "demo_index": match.demo_index,
             "total_cost": match.result.total_cost,
         }
+
+    def demo_rewards(self) -> list[np.ndarray]:
+        """The rewards each demo would get as an agent episode, ``(T_k,)`` per demo, scaled.
+
+        What a learner that mixes demo transitions into its batches (RLPD-style) stores with
+        them. Needs the reward scale: after the first episode, or a fixed scale.
+        """
+        if self.scaler.scale is None:
+            raise RuntimeError("the reward scale is set by the first episode; no demo rewards before it ends")
+        return [(self.rewarder(self._featurize(states)).rewards * self.scaler.scale).astype(np.float32)
+                for states in self._demo_states]

@@ -223,3 +223,102 @@ def test_bc_term_equals_the_mean_over_the_sampled_demo_batch(cartpole_demo):
         expected = model.bc_loss(model.demo_observations[index], model.demo_actions[index])
     assert len(th.unique(index)) < 100  # the demo (60 steps) is shorter than the batch: rows repeat
     assert stats["bc_loss"] == pytest.approx(expected.item(), rel=1e-5)
+
+
+# ---- the public code's learner ------------------------------------------------------------------
+
+def test_target_policy_smoothing_is_on_and_clipped(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
+    assert (model.target_policy_noise, model.target_noise_clip) == (0.1, 0.3)
+    observations = th.zeros((4000, 4))
+    with th.no_grad():
+        clean = model.actor_target(observations)
+        noise = model.target_actions(observations) - clean
+    assert noise.abs().max() <= 0.3 + 1e-6
+    assert noise.std() == pytest.approx(0.1, rel=0.1)  # a clip at 3 std barely changes it
+    assert (noise.abs() > 0.29).any()  # the clip is reached
+    model.target_policy_noise = 0.0
+    assert th.equal(model.target_actions(observations), clean.clamp(-1, 1))
+
+
+def test_straight_through_clamp_passes_gradients():
+    from koi_sb3.algorithm import straight_through_clamp
+
+    x = th.tensor([-2.0, -0.5, 0.5, 3.0], requires_grad=True)
+    y = straight_through_clamp(x)
+    (y * th.tensor([1.0, 2.0, 3.0, 4.0])).sum().backward()
+    assert y.tolist() == [-1.0, -0.5, 0.5, 1.0]
+    assert x.grad.tolist() == [1.0, 2.0, 3.0, 4.0]
+
+
+def test_actor_loss_gives_q_gradient_to_out_of_range_actions(cartpole_demo):
+    # Q(s, a) = a and pi(s) = bias = 0.95: with noise almost every sampled action leaves [-1, 1]
+    # on the positive side. A hard clamp would zero the gradient there; the straight-through clamp keeps it.
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_weight_mode="off",
+                    actor_noise_std=10.0, policy_kwargs={"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, **SMALL)
+    with th.no_grad():
+        model.actor.mu[0].weight.zero_()
+        model.actor.mu[0].bias.fill_(float(np.arctanh(0.95)))
+        q_linear = model.critic.q_networks[0][0]
+        q_linear.weight.zero_()
+        q_linear.weight[0, 4] = 1.0
+        q_linear.bias.zero_()
+    loss, _ = model.actor_loss(th.zeros((256, 4)))
+    loss.backward()
+    gradient = model.actor.mu[0].bias.grad.item()
+    # d(-mean Q)/d bias = -(1 - tanh^2) on every row with the straight-through clamp.
+    assert gradient == pytest.approx(-(1 - 0.95**2), rel=1e-4)
+
+
+def test_diagnostics_sign_on_a_toy_problem(cartpole_demo):
+    from koi_sb3.algorithm import discounted_returns
+
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
+                    learning_starts=10_000, batch_size=32, buffer_size=2000, seed=0)
+    model.learn(100)  # five 20-step episodes in the buffer, no update
+    stats = model.diagnostics()
+    buffer = model.replay_buffer
+    episode = buffer.recent_episodes(1)[0]
+    expected = discounted_returns(buffer.rewards[episode.rows, episode.env_index], model.gamma)
+    assert expected[-1] == pytest.approx(buffer.rewards[episode.rows[-1], episode.env_index])
+    assert stats["mc_return"] < 0 and stats["reward_scale"] > 0 and stats["demo_mse"] >= 0
+    assert 0.0 <= stats["frac_policy_preferred"] <= 1.0
+    for bias, sign in ((50.0, 1), (-50.0, -1)):  # a critic that says +50 (or -50) everywhere
+        with th.no_grad():
+            for q_net in model.critic.q_networks:
+                q_net[-1].weight.zero_()
+                q_net[-1].bias.fill_(bias)
+        stats = model.diagnostics()
+        assert np.sign(stats["overestimation"]) == sign
+        assert stats["q_data"] == pytest.approx(bias)
+
+
+def test_demo_transitions_carry_their_self_matched_n_step_returns(cartpole_demo):
+    env = wrapped_cartpole(cartpole_demo, max_steps=20)
+    model = KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], demo_batch_fraction=0.25, learning_starts=40,
+                    batch_size=32, buffer_size=2000, seed=0)
+    assert model._demo_batch(32) is None  # no reward scale before the first episode ends
+    model.learn(60)
+    rewards = env.demo_rewards()[0]
+    assert rewards.shape == (cartpole_demo.num_steps,) and (rewards <= 0).all()
+    batch = model._demo_batch(32)
+    assert batch.observations.shape == (8, 4) and batch.dones.sum() == 0
+    full = model._demo_transitions
+    gamma = model.gamma
+    assert full.rewards[0, 0].item() == pytest.approx(rewards[0] + gamma * rewards[1] + gamma**2 * rewards[2], rel=1e-5)
+    assert full.rewards[-1, 0].item() == pytest.approx(rewards[-1], rel=1e-5)  # the look-ahead stops at the end
+    assert full.discounts[-1, 0].item() == pytest.approx(gamma)
+    assert th.allclose(full.next_observations[-1], th.as_tensor(cartpole_demo.observations[-1], dtype=th.float32))
+    assert th.allclose(full.actions, model.demo_actions)
+
+
+def test_layer_norm_critic_trains_saves_and_loads(cartpole_demo, tmp_path):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo],
+                    policy_kwargs={"critic_layer_norm": True}, demo_batch_fraction=0.5, **SMALL)
+    model.learn(120)
+    assert any(isinstance(m, th.nn.LayerNorm) for m in model.critic_target.q_networks[0])
+    model.save(tmp_path / "m.zip")
+    loaded = KOIDDPG.load(tmp_path / "m.zip")
+    assert loaded.demo_batch_fraction == 0.5 and th.equal(loaded.demo_states, model.demo_states)
+    for a, b in zip(loaded.critic.parameters(), model.critic.parameters(), strict=True):
+        assert th.equal(a, b)
