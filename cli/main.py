@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from koi_sb3 import config as config_module
-from koi_sb3.config import METHODS, SEMANTIC_SOURCES, TrainConfig
+from koi_sb3.config import METHODS, PROTOCOLS, SEMANTIC_SOURCES, TrainConfig, config_for_protocol
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="KOI (key-state guided online imitation) on Meta-World with Stable-Baselines3.")
@@ -101,6 +101,8 @@ def collect(
     max_steps: Annotated[int, typer.Option(help="Step limit of an expert episode (cut at success + margin).")]
     = 500,
     success_margin: Annotated[int, typer.Option(help="Steps kept after the first success.")] = 10,
+    action_repeat: Annotated[int, typer.Option(help=HELP["action_repeat"] + " Use the training protocol's "
+                                               "(paper: 2, fixed-variation: 1).")] = 2,
 ) -> None:
     """Record scripted-expert demos (with frames) into OUT/demos.npz."""
     from koi_sb3.pipeline import collect_demos
@@ -111,7 +113,7 @@ def collect(
         raise OSError(f"cannot create the output folder {out}: {error.strerror}") from error
     path = out / "demos.npz"
     demos = collect_demos(task, episodes, path, task_seed=task_seed, max_steps=max_steps,
-                          success_margin=success_margin)
+                          success_margin=success_margin, action_repeat=action_repeat)
     console.print(f"wrote {len(demos)} demo(s) of {task} ({', '.join(str(d.num_steps) for d in demos)} steps) "
                   f"to [bold]{path}[/bold]")
 
@@ -165,6 +167,9 @@ def train(
     method: Annotated[str, typer.Option(help=" | ".join(METHODS))] = "koi",
     steps: Annotated[int, typer.Option(help=HELP["steps"])] = 20_000,
     seed: Annotated[int, typer.Option(help=HELP["seed"])] = 0,
+    protocol: Annotated[str, typer.Option(help="paper (random task variation at every reset, action repeat 2, "
+                                          "50 evaluation episodes) | fixed-variation (the demo's variation)")]
+    = "paper",
     out: Annotated[Path | None, typer.Option(help="Run directory (default runs/TASK/METHOD/seedS).")] = None,
     demos: Annotated[Path | None, typer.Option(help=HELP["demos"])] = None,
     semantic: Annotated[str, typer.Option(help=HELP["semantic"])] = "info",
@@ -175,10 +180,11 @@ def train(
     model: Annotated[str | None, typer.Option(help=HELP["vlm_model"])] = None,
     base_url: Annotated[str | None, typer.Option(help=HELP["vlm_base_url"])] = None,
     subgoals: Annotated[str | None, typer.Option(help="Semicolon-separated subgoals for --semantic vlm.")] = None,
-    bc_steps: Annotated[int, typer.Option(help=HELP["bc_steps"])] = 2000,
-    bc_weight_mode: Annotated[str, typer.Option(help=HELP["bc_weight_mode"])] = "linear",
-    eval_every: Annotated[int, typer.Option(help=HELP["eval_every"])] = 2000,
-    eval_episodes: Annotated[int, typer.Option(help=HELP["eval_episodes"])] = 5,
+    bc_steps: Annotated[int | None, typer.Option(help=HELP["bc_steps"] + " Default: the protocol's.")] = None,
+    bc_weight_mode: Annotated[str | None, typer.Option(help=HELP["bc_weight_mode"])] = None,
+    eval_every: Annotated[int | None, typer.Option(help=HELP["eval_every"] + " Default: the protocol's.")] = None,
+    eval_episodes: Annotated[int | None, typer.Option(help=HELP["eval_episodes"] + " Default: the protocol's.")]
+    = None,
     paper_network: Annotated[bool, typer.Option(help="Use the paper's 1024-unit layers (about 5x slower).")]
     = False,
     setting: Annotated[list[str] | None, typer.Option("--set", help="KEY=VALUE for any other config field "
@@ -192,12 +198,16 @@ def train(
     from koi_sb3.pipeline import load_run_config, resolved_config_json
     from koi_sb3.pipeline import train as run_training
 
-    config = TrainConfig(
-        task=task, method=method, steps=steps, seed=seed, demos=str(demos) if demos else None, semantic=semantic,
-        semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags), motion=motion,
-        marginal=marginal, vlm_model=model, vlm_base_url=base_url, vlm_subgoals=parse_subgoals(subgoals),
-        bc_steps=bc_steps, bc_weight_mode=bc_weight_mode, eval_every=eval_every,
-        eval_episodes=eval_episodes, net_arch=(1024, 1024) if paper_network else (256, 256),
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown --protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+    given = {"bc_steps": bc_steps, "bc_weight_mode": bc_weight_mode, "eval_every": eval_every,
+             "eval_episodes": eval_episodes}
+    config = config_for_protocol(
+        protocol, task=task, method=method, steps=steps, seed=seed, demos=str(demos) if demos else None,
+        semantic=semantic, semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags),
+        motion=motion, marginal=marginal, vlm_model=model, vlm_base_url=base_url,
+        vlm_subgoals=parse_subgoals(subgoals), net_arch=(1024, 1024) if paper_network else (256, 256),
+        **{key: value for key, value in given.items() if value is not None},
     )
     overrides = dict(parse_setting(s) for s in setting or [])
     if overrides:
@@ -239,16 +249,14 @@ def evaluate(
     from koi_sb3.algorithm import KOIDDPG
     from koi_sb3.config import TrainConfig
     from koi_sb3.demos import save_demos
-    from koi_sb3.metaworld_env import make_metaworld_env
-    from koi_sb3.pipeline import evaluate_success, load_run_config, record_rollout
+    from koi_sb3.pipeline import evaluate_success, load_run_config, make_task_env, record_rollout
 
     if not model.is_file():
         raise FileNotFoundError(f"model file {model} does not exist")
     run_dir = model.parent.parent if model.parent.name == "checkpoints" else model.parent
     config = load_run_config(run_dir) if (run_dir / "config.json").is_file() else TrainConfig()
     config = replace(config, task=task) if task else config
-    env = make_metaworld_env(config.task, config.task_seed, max_steps=config.max_episode_steps,
-                             task_variation=config.task_variation)
+    env = make_task_env(config, evaluation=True)
     agent = KOIDDPG.load(model, env=None)
     result = evaluate_success(agent, env, episodes)
     table = Table("task", "episodes", "success rate", "mean return")

@@ -14,7 +14,8 @@ import json
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["METHODS", "SEMANTIC_SOURCES", "TASK_FLAGS", "TrainConfig", "config_from_json"]
+__all__ = ["METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TASK_FLAGS", "TrainConfig", "config_for_protocol",
+           "config_from_json"]
 
 SEMANTIC_SOURCES: tuple[str, ...] = ("info", "manual", "uniform", "uvd", "vlm")
 
@@ -40,6 +41,19 @@ TASK_FLAGS: dict[str, tuple[str, ...]] = {
 }
 
 
+# Evaluation protocols. "paper": the public KOI code's Meta-World setting (a random task
+# variation at every reset, action repeat 2, 6,000 seed steps, 50 evaluation episodes every
+# 10,000 frames, BC trained for the paper's 50,000 steps). "fixed-variation": train and
+# evaluate on the demo's own variation with no action repeat (this project's first setting:
+# one deterministic evaluation episode is all there is to see).
+PROTOCOLS: dict[str, dict[str, Any]] = {
+    "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
+              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50},
+    "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "learning_starts": 1000,
+                        "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1},
+}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything `koi-sb3 train` needs; saved as config.json in the run directory."""
@@ -54,8 +68,12 @@ class TrainConfig:
     """Seed of the networks, exploration noise and replay sampling."""
     task_seed: int = 0
     """Seed of the Meta-World task variations (object and goal positions)."""
-    task_variation: int | None = 0
-    """Variation to train and evaluate on (the demo's); None samples one at every reset."""
+    protocol: str = "paper"
+    """The preset the run's protocol fields came from: paper | fixed-variation (see PROTOCOLS)."""
+    task_variation: int | None = None
+    """Variation to train and evaluate on (the demo's is 0); None samples one at every reset (the paper)."""
+    action_repeat: int = 2
+    """Simulator steps per agent action (the public code's 2); demos are recorded with it."""
     max_episode_steps: int = 150
     """Agent steps per episode (the public KOI code's 150)."""
     demos: str | None = None
@@ -88,8 +106,8 @@ class TrainConfig:
     """Floor of the standardiser's per-dimension std (observation units)."""
     reward_target: float = 10.0
     """The first episode's rewards are scaled to sum to -reward_target."""
-    bc_steps: int = 2000
-    """Behaviour-cloning gradient steps before fine-tuning."""
+    bc_steps: int = 50_000
+    """Behaviour-cloning gradient steps before fine-tuning (the paper's 50,000)."""
     bc_batch_size: int = 256
     """Batch size of BC pretraining."""
     bc_learning_rate: float = 1e-4
@@ -98,6 +116,8 @@ class TrainConfig:
     """lam of the BC regulariser: linear (the paper's linear(1, 0.1, 20000)) | qfilter | constant | off."""
     bc_alpha: float = 0.03
     """Weight alpha of the BC regulariser."""
+    net: str = "sb3"
+    """Network shape: sb3 (plain MLP) | public-code (Linear-LayerNorm-Tanh trunk to 50 features first)."""
     net_arch: tuple[int, ...] = (256, 256)
     """Hidden layers of actor and critics (the paper: 1024, 1024)."""
     n_critics: int = 2
@@ -108,8 +128,8 @@ class TrainConfig:
     """Replay buffer size."""
     batch_size: int = 256
     """Mini-batch size."""
-    learning_starts: int = 1000
-    """Env steps before the first update (the policy acts from the start)."""
+    learning_starts: int = 6000
+    """Env steps before the first update (the public code's 6,000; the policy acts from the start)."""
     train_freq: int = 2
     """One update every this many env steps."""
     n_steps: int = 3
@@ -120,16 +140,28 @@ class TrainConfig:
     """Soft-update rate of the targets."""
     exploration_std: float = 0.1
     """Std of the Gaussian exploration noise."""
+    target_policy_noise: float = 0.1
+    """Std of the noise on the critic target's next action (target-policy smoothing; 0 turns it off)."""
+    target_noise_clip: float = 0.3
+    """Clip of that noise (the public code's 0.3)."""
+    diagnostics_every: int = 5000
+    """Env steps between the diag/* records (critic against returns; 0 turns them off)."""
+    critic_layer_norm: bool = False
+    """LayerNorm after every hidden layer of the Q heads (RLPD; not in the public code)."""
+    demo_batch_fraction: float = 0.0
+    """Share of each update's batch taken from the demo's own transitions (RLPD; the public code: 0)."""
+    gradient_steps: int = 1
+    """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0
     """Env steps after learning_starts with critic-only updates (not in the paper)."""
     bc_loss_form: str = "gaussian-nll"
     """BC term: gaussian-nll (public code) or norm (the paper's ||a_d - pi(s_d)||)."""
     torch_threads: int = 0
     """Torch CPU threads; 0 keeps torch's default (use 1 per process for parallel runs)."""
-    eval_every: int = 2000
-    """Env steps between evaluations."""
-    eval_episodes: int = 5
-    """Episodes per evaluation (deterministic policy, success at the final step)."""
+    eval_every: int = 5000
+    """Env steps between evaluations (the public code: 10,000 frames)."""
+    eval_episodes: int = 50
+    """Episodes per evaluation (deterministic policy, success at the final step; the public code's 50)."""
     checkpoint_every: int = 10_000
     """Env steps between checkpoints."""
 
@@ -142,6 +174,12 @@ class TrainConfig:
             raise ValueError(f"unknown motion source {self.motion!r}; choose flow, uniform, state or none")
         if self.features not in ("standardized", "raw"):
             raise ValueError(f"unknown features {self.features!r}; choose standardized or raw")
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+        if self.net not in ("sb3", "public-code"):
+            raise ValueError(f"unknown net {self.net!r}; choose sb3 or public-code")
+        if self.task_variation is not None and not 0 <= self.task_variation < 50:
+            raise ValueError(f"`task_variation` must be in [0, 49] or null, got {self.task_variation}")
         if self.marginal not in ("public-code", "paper"):
             raise ValueError(f"unknown marginal preset {self.marginal!r}; choose public-code or paper")
         if self.semantic == "vlm" and not self.vlm_model and self.method in ("koi", "koi-no-mcm"):
@@ -150,7 +188,8 @@ class TrainConfig:
         if self.semantic == "manual" and not self.semantic_indices and self.method in ("koi", "koi-no-mcm"):
             raise ValueError("semantic=manual needs semantic_indices (0-based, one per subgoal)")
         for name in ("steps", "bc_steps", "eval_every", "eval_episodes", "checkpoint_every", "num_demos",
-                     "max_episode_steps", "batch_size", "buffer_size", "train_freq", "n_steps"):
+                     "max_episode_steps", "batch_size", "buffer_size", "train_freq", "n_steps", "action_repeat",
+                     "gradient_steps"):
             minimum = 0 if name in ("steps", "bc_steps") else 1
             if getattr(self, name) < minimum:
                 raise ValueError(f"`{name}` must be >= {minimum}, got {getattr(self, name)}")
@@ -169,11 +208,27 @@ class TrainConfig:
         return {key: list(value) if isinstance(value, tuple) else value for key, value in data.items()}
 
 
+def config_for_protocol(protocol: str, **values: Any) -> TrainConfig:
+    """A config with a protocol preset's fields, then ``values`` on top.
+
+    Example:
+        >>> config_for_protocol("fixed-variation", steps=100).task_variation
+        0
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+    return TrainConfig(protocol=protocol, **{**PROTOCOLS[protocol], **values})
+
+
 def config_from_json(data: dict[str, Any]) -> TrainConfig:
     """Rebuild a config from config.json (extra keys such as versions are ignored)."""
     known = {f.name for f in fields(TrainConfig)}
     values: dict[str, Any] = {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()
               if key in known}
+    if "protocol" not in data:
+        # Written before protocols existed: that code had the fixed variation and no target smoothing.
+        values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation",
+                  **values}
     return TrainConfig(**values)
 
 

@@ -62,6 +62,7 @@ from koi_sb3.keystates import (
     save_key_states,
 )
 from koi_sb3.metaworld_env import check_task, make_metaworld_env, record_expert_demo
+from koi_sb3.networks import policy_kwargs_for
 from koi_sb3.rewards import RewardScaler
 from koi_sb3.wrapper import KOIRewardWrapper
 
@@ -83,12 +84,13 @@ EVALUATIONS_HEADER = ("step", "success_rate", "mean_return", "episodes")
 
 def collect_demos(task: str, episodes: int, out: str | os.PathLike[str], *, task_seed: int = 0,
                   max_steps: int = 500, success_margin: int = 10, render: bool = True,
-                  image_size: int = 84, max_failures: int = 5) -> list[Demonstration]:
+                  image_size: int = 84, max_failures: int = 5, action_repeat: int = 1) -> list[Demonstration]:
     """Record ``episodes`` successful scripted-expert demos and write them to ``out`` (.npz).
 
     Demo k is recorded on task variation k (of ``task_seed``'s 50); a variation where
     the expert fails within ``max_steps`` is skipped, and ``max_failures`` failures in a
-    row end the search. The file is written once, atomically, at the end.
+    row end the search. ``action_repeat`` must be the training env's. The file is written
+    once, atomically, at the end.
     """
     check_task(task)
     if not 1 <= episodes <= 50:
@@ -98,7 +100,8 @@ def collect_demos(task: str, episodes: int, out: str | os.PathLike[str], *, task
     failures = 0
     for variation in range(50):
         demo = record_expert_demo(task, task_seed, task_variation=variation, max_steps=max_steps,
-                                  success_margin=success_margin, render=render, image_size=image_size)
+                                  success_margin=success_margin, render=render, image_size=image_size,
+                                  action_repeat=action_repeat)
         failures = 0 if demo is not None else failures + 1
         if demo is not None:
             demos.append(demo)
@@ -303,11 +306,20 @@ def _featurizer(config: TrainConfig, demos: Sequence[Demonstration]) -> Standard
     return Standardizer.fit([d.observations for d in demos], min_std=config.feature_min_std)
 
 
+EVAL_VARIATION_SEED = 10_000  # evaluation variations are drawn from seed + this, apart from training's
+
+
+def make_task_env(config: TrainConfig, *, evaluation: bool = False) -> Any:
+    """The run's Meta-World env (protocol fields of ``config``); evaluation envs draw other variations."""
+    return make_metaworld_env(config.task, config.task_seed, max_steps=config.max_episode_steps,
+                              task_variation=config.task_variation, action_repeat=config.action_repeat,
+                              variation_seed=config.seed + (EVAL_VARIATION_SEED if evaluation else 0))
+
+
 def build_training_env(config: TrainConfig, demos: Sequence[Demonstration], key_states: Sequence[KeyStates],
                        reward_scale: float | None = None) -> KOIRewardWrapper:
     """The Meta-World env wrapped for OT rewards, as `train` uses it."""
-    env = make_metaworld_env(config.task, config.task_seed, max_steps=config.max_episode_steps,
-                             task_variation=config.task_variation)
+    env = make_task_env(config)
     scaler = RewardScaler(target=config.reward_target, fixed_scale=reward_scale)
     return KOIRewardWrapper(env, demos, [k.weights for k in key_states], featurizer=_featurizer(config, demos),
                             reward_scale=scaler)
@@ -318,10 +330,13 @@ def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration]) -
         "MlpPolicy", env, demos=demos, bc_weight_mode=config.bc_weight_mode,  # type: ignore[arg-type]
         bc_alpha=config.bc_alpha, bc_loss_form=config.bc_loss_form,  # type: ignore[arg-type]
         exploration_std=config.exploration_std, critic_warmup_steps=config.critic_warmup_steps,
-        learning_rate=config.learning_rate,
+        target_policy_noise=config.target_policy_noise, target_noise_clip=config.target_noise_clip,
+        diagnostics_every=config.diagnostics_every, learning_rate=config.learning_rate,
         buffer_size=config.buffer_size, learning_starts=config.learning_starts, batch_size=config.batch_size,
         tau=config.tau, gamma=config.gamma, train_freq=config.train_freq, n_steps=config.n_steps,
-        policy_kwargs={"net_arch": list(config.net_arch), "n_critics": config.n_critics}, seed=config.seed,
+        gradient_steps=config.gradient_steps, demo_batch_fraction=config.demo_batch_fraction,
+        policy_kwargs=policy_kwargs_for(config.net, config.net_arch, config.n_critics,
+                                        critic_layer_norm=config.critic_layer_norm), seed=config.seed,
     )
 
 
@@ -377,13 +392,13 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
     else:
         if config.demos:
             raise FileNotFoundError(f"demo file {demo_path} does not exist (record one with `koi-sb3 collect`)")
-        demos = collect_demos(config.task, config.num_demos, demo_path, task_seed=config.task_seed)
+        demos = collect_demos(config.task, config.num_demos, demo_path, task_seed=config.task_seed,
+                              action_repeat=config.action_repeat)
     key_states = key_states_for(config, demos)
     save_key_states(run_dir / "keystates.json", key_states)
 
     env = build_training_env(config, demos, key_states, state.get("reward_scale"))
-    eval_env = make_metaworld_env(config.task, config.task_seed, max_steps=config.max_episode_steps,
-                                  task_variation=config.task_variation)
+    eval_env = make_task_env(config, evaluation=True)
     evaluations = run_dir / "evaluations.csv"
     on_result = None if progress is None else progress.evaluated
     if resume:
