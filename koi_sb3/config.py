@@ -48,9 +48,9 @@ TASK_FLAGS: dict[str, tuple[str, ...]] = {
 # one deterministic evaluation episode is all there is to see).
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
-              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50},
+              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter"},
     "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "learning_starts": 1000,
-                        "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1},
+                        "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1, "bc_weight_mode": "linear"},
 }
 
 
@@ -112,8 +112,8 @@ class TrainConfig:
     """Batch size of BC pretraining."""
     bc_learning_rate: float = 1e-4
     """Learning rate of BC pretraining."""
-    bc_weight_mode: str = "linear"
-    """lam of the BC regulariser: linear (the paper's linear(1, 0.1, 20000)) | qfilter | constant | off."""
+    bc_weight_mode: str = "qfilter"
+    """lam of the BC regulariser: qfilter (the paper, public code) | linear (linear(1, 0.1, 20000)) | constant | off."""
     bc_alpha: float = 0.03
     """Weight alpha of the BC regulariser."""
     net: str = "sb3"
