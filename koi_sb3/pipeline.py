@@ -13,7 +13,8 @@ Layout of a run directory::
                            one folder per segment of a resumed run
     checkpoints/           latest.zip, latest_replay_buffer.pkl, state.json
     final_model.zip        the trained KOIDDPG
-    learning_curve.png     success rate against env steps
+    learning_curve.png     success rate against env steps (the BC level dotted)
+    diagnostics.png        critic against returns, lam, demo MSE (see docs/training.md)
 
 Example (the key states a method uses, on a small synthetic demo):
     >>> import numpy as np
@@ -473,9 +474,11 @@ def _finish(model: KOIDDPG, run_dir: Path, final: EvaluationResult | None, inter
     final_model = run_dir / "final_model.zip"
     with atomic_path(final_model) as temporary:
         model.save(temporary)
-    from koi_sb3.plots import plot_learning_curves
+    from koi_sb3.plots import plot_diagnostics, plot_learning_curves, read_diagnostics
 
     plot_learning_curves([run_dir], run_dir / "learning_curve.png")
+    if "diag/q_data" in read_diagnostics(run_dir):
+        plot_diagnostics(run_dir, run_dir / "diagnostics.png")
     return TrainResult(run_dir, final_model, final, interrupted)
 
 

@@ -38,7 +38,16 @@ from koi_sb3.demos import Demonstration
 from koi_sb3.keystates import KeyStates
 from koi_sb3.rewards import OTResult, ot_rewards
 
-__all__ = ["learning_curve_data", "plot_key_states", "plot_learning_curves", "plot_reward_comparison", "read_run"]
+__all__ = ["DIAGNOSTIC_PANELS", "learning_curve_data", "plot_diagnostics", "plot_key_states", "plot_learning_curves",
+           "plot_reward_comparison", "read_diagnostics", "read_run"]
+
+# Panels of plot_diagnostics: title -> the diag/ and train/ records drawn in it.
+DIAGNOSTIC_PANELS: dict[str, tuple[str, ...]] = {
+    "critic against returns": ("diag/q_data", "diag/mc_return", "diag/q_policy", "diag/q_bc"),
+    "BC weight and preference": ("train/lambda", "diag/frac_policy_preferred"),
+    "actor on the demo (MSE)": ("diag/demo_mse",),
+    "success of training episodes": ("rollout/success_rate",),
+}
 
 
 def _save(figure: Any, path: str | os.PathLike[str]) -> Path:
@@ -109,6 +118,9 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]], out_png: st
             line = axis.plot(steps, mean, label=f"{method} ({seeds} seed{'' if seeds == 1 else 's'})")[0]
             axis.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2,
                               color=line.get_color())
+            if steps[0] == 0 and method != "bc":  # the evaluation before fine-tuning is the BC policy's
+                axis.axhline(mean[0], color=line.get_color(), linestyle=":", alpha=0.8,
+                             label=f"{method} at step 0 (BC): {mean[0]:.2f}")
         axis.set(title=task, xlabel="env steps", ylabel="success rate", ylim=(-0.05, 1.05))
         axis.grid(alpha=0.3)
         axis.legend(fontsize=8)
@@ -119,6 +131,43 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]], out_png: st
             writer.writeheader()
             writer.writerows(rows)
     return rows
+
+
+def read_diagnostics(run_dir: str | os.PathLike[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{record: (env steps, values)}`` of the diag/, train/lambda and rollout/success_rate records of a run.
+
+    Reads every ``logs/from_step_N/progress.csv`` of the run (resumed runs have several);
+    a diag record is kept once per value change (SB3 repeats the last value at every dump).
+    """
+    wanted = {key for keys in DIAGNOSTIC_PANELS.values() for key in keys}
+    series: dict[str, dict[float, float]] = defaultdict(dict)
+    for path in sorted(Path(run_dir).glob("logs/from_step_*/progress.csv")):
+        for row in csv.DictReader(path.open()):
+            step = row.get("time/total_timesteps")
+            if not step:
+                continue
+            for key in wanted:
+                if row.get(key):
+                    series[key].setdefault(float(step), float(row[key]))
+    return {key: (np.array(sorted(points)), np.array([points[k] for k in sorted(points)]))
+            for key, points in series.items()}
+
+
+def plot_diagnostics(run_dir: str | os.PathLike[str], out_png: str | os.PathLike[str]) -> dict[str, Any]:
+    """The diagnostics of docs/training.md against env steps, one panel per question; returns what it drew."""
+    data = read_diagnostics(run_dir)
+    if not data:
+        raise ValueError(f"no diagnostics logged in {run_dir}/logs (KOIDDPG logs them every diagnostics_every steps)")
+    figure, axes = plt.subplots(1, len(DIAGNOSTIC_PANELS), figsize=(4.6 * len(DIAGNOSTIC_PANELS), 3.4))
+    for axis, (title, keys) in zip(axes, DIAGNOSTIC_PANELS.items(), strict=True):
+        for key in keys:
+            if key in data:
+                axis.plot(*data[key], label=key.split("/")[1], marker=".")
+        axis.set(title=title, xlabel="env steps")
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=8)
+    _save(figure, out_png)
+    return data
 
 
 def plot_key_states(demo: Demonstration, keys: KeyStates, sheet_png: str | os.PathLike[str],

@@ -10,7 +10,8 @@ from koi_sb3.pipeline import train
 
 runner = CliRunner()
 TINY = ["--set", "max_episode_steps=60", "--set", "learning_starts=100", "--set", "batch_size=64",
-        "--set", "checkpoint_every=200", "--bc-steps", "20", "--eval-every", "200", "--eval-episodes", "1"]
+        "--set", "checkpoint_every=200", "--set", "diagnostics_every=200", "--bc-steps", "20", "--eval-every", "200",
+        "--eval-episodes", "1"]
 
 
 def invoke(*args):
@@ -61,6 +62,27 @@ def test_dry_run_prints_resolved_config():
     assert data["versions"]["stable-baselines3"] and "git_revision" in data
 
 
+def test_protocol_presets_and_explicit_options():
+    paper = json.loads(invoke("train", "--dry-run").output)
+    assert paper["protocol"] == "paper" and paper["task_variation"] is None and paper["action_repeat"] == 2
+    assert (paper["bc_steps"], paper["learning_starts"], paper["eval_episodes"]) == (50_000, 6000, 50)
+    assert paper["bc_weight_mode"] == "qfilter" and paper["target_noise_clip"] == 0.3
+    fixed = json.loads(invoke("train", "--protocol", "fixed-variation", "--bc-steps", "300", "--dry-run").output)
+    assert fixed["task_variation"] == 0 and fixed["action_repeat"] == 1 and fixed["bc_weight_mode"] == "linear"
+    assert fixed["bc_steps"] == 300  # an explicit option wins over the preset
+    result = invoke("train", "--protocol", "papr", "--dry-run")
+    assert result.exit_code == 2 and "unknown --protocol 'papr'" in result.output and "fixed-variation" in result.output
+
+
+def test_configs_from_before_protocols_keep_their_setting():
+    from koi_sb3.config import config_from_json
+
+    old = config_from_json({"task": "drawer-open-v3", "steps": 100, "bc_steps": 2000})
+    assert (old.protocol, old.task_variation, old.action_repeat, old.target_policy_noise) == (
+        "fixed-variation", 0, 1, 0.0)
+    assert config_from_json(TrainConfig(steps=5).to_json()) == TrainConfig(steps=5)
+
+
 def test_keystates_command(demo_file):
     result = invoke("keystates", demo_file, "--semantic", "info", "--motion", "flow")
     assert result.exit_code == 0, result.output
@@ -76,7 +98,7 @@ def test_train_evaluate_reward_plot(demo_file, tmp_path):
     result = invoke("train", "--steps", "400", "--out", run, "--demos", demo_file, *TINY)
     assert result.exit_code == 0, result.output
     for name in ("config.json", "keystates.json", "evaluations.csv", "final_model.zip", "learning_curve.png",
-                 "logs/from_step_0/progress.csv", "checkpoints/latest.zip"):
+                 "diagnostics.png", "logs/from_step_0/progress.csv", "checkpoints/latest.zip"):
         assert (run / name).exists(), name
     steps = [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())]
     assert steps == [0, 200, 400]
