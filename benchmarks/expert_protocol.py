@@ -1,0 +1,74 @@
+"""The scripted experts under the paper protocol: demo lengths, and why demos are cut after success.
+
+    python benchmarks/expert_protocol.py          # about 2 minutes on 2 cores
+
+For each paper task: the demo `koi-sb3 train --protocol paper` records (variation 0,
+action repeat 2, cut 10 agent steps after the first success), and the expert run
+full-length (150 agent steps) on random task variations, as the public code's demos
+are: how often it succeeds at some step, and how often it is still successful at the
+last step (the success measure of evaluation). An expert that drifts after success
+would teach the drift. Writes docs/results/expert_protocol.json and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def expert_episodes(task: str, episodes: int, seed: int) -> dict[str, float]:
+    from koi_sb3.metaworld_env import import_metaworld, make_metaworld_env
+
+    env = make_metaworld_env(task, max_steps=150, task_variation=None, action_repeat=2, variation_seed=seed)
+    expert: Any = import_metaworld().policies.ENV_POLICY_MAP[task]()
+    ever, last = [], []
+    for _ in range(episodes):
+        observation, _ = env.reset()
+        done, succeeded, info = False, False, {}
+        while not done:
+            observation, _, terminated, truncated, info = env.step(np.clip(expert.get_action(observation), -1, 1))
+            succeeded = succeeded or bool(info["is_success"])
+            done = terminated or truncated
+        ever.append(succeeded)
+        last.append(bool(info["is_success"]))
+    return {"success_at_some_step": float(np.mean(ever)), "success_at_last_step": float(np.mean(last))}
+
+
+def main() -> None:
+    from koi_sb3.metaworld_env import PAPER_TASKS, record_expert_demo
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    results = []
+    for task in PAPER_TASKS:
+        demo = record_expert_demo(task, 0, max_steps=150, render=False, action_repeat=2)
+        assert demo is not None, f"the {task} expert failed on variation 0"
+        first = int(np.argmax(demo.infos["success"]))
+        results.append({"task": task, "demo_steps": demo.num_steps, "first_success_step": first,
+                        **expert_episodes(task, args.episodes, args.seed)})
+    payload = {"command": "python benchmarks/expert_protocol.py", "machine": f"{platform.machine()}, "
+               f"{os.cpu_count()} cores", "date": time.strftime("%Y-%m-%d"), "episodes": args.episodes,
+               "results": results}
+    out = REPO / "docs" / "results" / "expert_protocol.json"
+    out.write_text(json.dumps(payload, indent=1) + "\n")
+    print(f"{'task':26s} demo steps  first success  success at some step  at the last step ({args.episodes} variations)")
+    for r in results:
+        print(f"{r['task']:26s} {r['demo_steps']:10d}  {r['first_success_step']:13d}  "
+              f"{r['success_at_some_step']:20.2f}  {r['success_at_last_step']:.2f}")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
