@@ -63,7 +63,8 @@ def main() -> None:
                "results": results}
     out = REPO / "docs" / "results" / "expert_protocol.json"
     out.write_text(json.dumps(payload, indent=1) + "\n")
-    print(f"{'task':26s} demo steps  first success  success at some step  at the last step ({args.episodes} variations)")
+    print(f"{'task':26s} demo steps  first success  success at some step  at the last step "
+          f"({args.episodes} variations)")
     for r in results:
         print(f"{r['task']:26s} {r['demo_steps']:10d}  {r['first_success_step']:13d}  "
               f"{r['success_at_some_step']:20.2f}  {r['success_at_last_step']:.2f}")
