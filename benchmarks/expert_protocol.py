@@ -34,7 +34,7 @@ def expert_episodes(task: str, episodes: int, seed: int) -> dict[str, float]:
     ever, last = [], []
     for _ in range(episodes):
         observation, _ = env.reset()
-        done, succeeded, info = False, False, {}
+        done, succeeded, info = False, False, dict[str, Any]()
         while not done:
             observation, _, terminated, truncated, info = env.step(np.clip(expert.get_action(observation), -1, 1))
             succeeded = succeeded or bool(info["is_success"])
