@@ -85,7 +85,7 @@ EVALUATIONS_HEADER = ("step", "success_rate", "mean_return", "episodes")
 
 def collect_demos(task: str, episodes: int, out: str | os.PathLike[str], *, task_seed: int = 0,
                   max_steps: int = 500, success_margin: int = 10, render: bool = True,
-                  image_size: int = 84, max_failures: int = 5, action_repeat: int = 1) -> list[Demonstration]:
+                  image_size: int = 84, max_failures: int = 5, action_repeat: int = 2) -> list[Demonstration]:
     """Record ``episodes`` successful scripted-expert demos and write them to ``out`` (.npz).
 
     Demo k is recorded on task variation k (of ``task_seed``'s 50); a variation where

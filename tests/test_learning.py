@@ -2,13 +2,14 @@
 
 import pytest
 
-from koi_sb3.config import TrainConfig
+from koi_sb3.config import config_for_protocol
 from koi_sb3.pipeline import train
 
 
 @pytest.mark.slow
 def test_koi_fine_tuning_succeeds_on_drawer_open(tmp_path):
-    # Seed 1's BC start failed on drawer-open in docs/benchmarks.md; fine-tuning solved it by 2000 steps.
-    config = TrainConfig(task="drawer-open-v3", method="koi", steps=6000, seed=1, eval_every=2000, eval_episodes=1)
+    # On the demo's own variation, seed 1's BC start failed on drawer-open in docs/benchmarks.md; fine-tuning
+    # solved it by 2000 steps.
+    config = config_for_protocol("fixed-variation", task="drawer-open-v3", method="koi", steps=6000, seed=1)
     result = train(config, tmp_path / "run")
     assert result.final_evaluation is not None and result.final_evaluation.success_rate == 1.0
