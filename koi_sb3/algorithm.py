@@ -481,6 +481,8 @@ class KOIDDPG(DDPG):
         * ``q_policy``, ``q_bc``: Q at the policy's and the frozen BC policy's actions;
           ``frac_policy_preferred``: the fraction of those states where Q(s, pi) > Q(s, pi_bc)
           (the Q-filter's ``lam`` is one minus it).
+        * ``policy_shift``: mean ``||pi(s) - pi_bc(s)||`` on those states: how far the actor has
+          moved from BC where it actually goes (the BC term only holds it on the demo's states).
         * ``demo_mse``: the actor's squared error on the demo actions; ``reward_scale``: the
           OT reward scale of the (first) env, when it has one.
 
@@ -508,13 +510,15 @@ class KOIDDPG(DDPG):
         obs = th.as_tensor(np.concatenate(observations), dtype=th.float32, device=self.device)
         taken = th.as_tensor(np.concatenate(actions), dtype=th.float32, device=self.device)
         with th.no_grad():
+            policy_actions, bc_actions = self.actor(obs), self.bc_actor(obs)
             q_data = self._q(obs, taken)
-            q_policy = self._q(obs, self.actor(obs))
-            q_bc = self._q(obs, self.bc_actor(obs))
+            q_policy = self._q(obs, policy_actions)
+            q_bc = self._q(obs, bc_actions)
         mc_return = float(np.concatenate(returns).mean())
         stats.update(q_data=float(q_data.mean()), mc_return=mc_return, overestimation=float(q_data.mean()) - mc_return,
                      q_policy=float(q_policy.mean()), q_bc=float(q_bc.mean()),
-                     frac_policy_preferred=float((q_policy > q_bc).float().mean()))
+                     frac_policy_preferred=float((q_policy > q_bc).float().mean()),
+                     policy_shift=float(th.linalg.vector_norm(policy_actions - bc_actions, dim=1).mean()))
         return stats
 
     def _reward_scale(self) -> float | None:

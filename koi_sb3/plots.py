@@ -45,7 +45,7 @@ __all__ = ["DIAGNOSTIC_PANELS", "learning_curve_data", "plot_diagnostics", "plot
 DIAGNOSTIC_PANELS: dict[str, tuple[str, ...]] = {
     "critic against returns": ("diag/q_data", "diag/mc_return", "diag/q_policy", "diag/q_bc"),
     "BC weight and preference": ("train/lambda", "diag/frac_policy_preferred"),
-    "actor on the demo (MSE)": ("diag/demo_mse",),
+    "actor against BC": ("diag/demo_mse", "diag/policy_shift"),
     "success of training episodes": ("rollout/success_rate",),
 }
 

@@ -282,7 +282,7 @@ def test_diagnostics_sign_on_a_toy_problem(cartpole_demo):
     expected = discounted_returns(buffer.rewards[episode.rows, episode.env_index], model.gamma)
     assert expected[-1] == pytest.approx(buffer.rewards[episode.rows[-1], episode.env_index])
     assert stats["mc_return"] < 0 and stats["reward_scale"] > 0 and stats["demo_mse"] >= 0
-    assert 0.0 <= stats["frac_policy_preferred"] <= 1.0
+    assert 0.0 <= stats["frac_policy_preferred"] <= 1.0 and stats["policy_shift"] == pytest.approx(0.0, abs=1e-6)
     for bias, sign in ((50.0, 1), (-50.0, -1)):  # a critic that says +50 (or -50) everywhere
         with th.no_grad():
             for q_net in model.critic.q_networks:
