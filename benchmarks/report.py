@@ -35,6 +35,22 @@ def learning_table(data: dict[str, Any]) -> str:
                               f"{data['wall_seconds']} s)."
 
 
+def collapse_table(data: dict[str, Any]) -> str:
+    """Per seed: BC's success (step 0), the largest fall below it after BC, the final change, the last step."""
+    def cells(values: list[float | None]) -> str:
+        return ", ".join("-" if v is None else f"{v:+.2f}" for v in values)
+
+    lines = ["| task | method | BC success per seed | largest fall below BC | final - BC | last step |",
+             "|---|---|---|---|---|---|"]
+    for row in data["results"]:
+        if "bc_success" not in row:
+            continue
+        bc = ", ".join("-" if v is None else f"{v:.2f}" for v in row["bc_success"])
+        lines.append(f"| {row['task']} | {row['method']} | {bc} | {cells(row['worst_drop_below_bc'])} | "
+                     f"{cells(row['final_minus_bc'])} | {', '.join(str(v) for v in row['last_step'])} |")
+    return "\n".join(lines)
+
+
 def cost_tables(data: dict[str, Any]) -> str:
     lines = ["| T | demos | loop of `ot.sinkhorn` (ms) | ours (ms) | speed-up | largest reward difference |",
              "|---|---|---|---|---|---|"]
@@ -79,6 +95,9 @@ def main() -> None:
         print(f"<!-- from docs/results/{path.name} -->")
         tables = {"cost": cost_tables, "reward_ranking": ranking_table}.get(name, learning_table)
         print(tables(data))
+        if tables is learning_table and any("bc_success" in row for row in data["results"]):
+            print()
+            print(collapse_table(data))
         print()
 
 

@@ -80,11 +80,20 @@ def summarise(run_dirs: list[Path], report_steps: list[int]) -> list[dict[str, A
             values = [float(np.interp(step, s, v)) for s, v in runs]
             at[str(step)] = {"mean": float(np.mean(values)), "std": float(np.std(values))}
         per_seed_mean = [float(np.mean(v)) for _, v in runs]
+        # The evaluation at step 0 is the BC policy's: how far below it does fine-tuning ever fall, and where does
+        # it end? (Positive drop: below BC.)
+        bc_level = [float(v[0]) if s[0] == 0 else None for s, v in runs]
+        worst_drop = [None if b is None or len(v) < 2 else round(b - float(np.min(v[1:])), 4)
+                      for b, (_, v) in zip(bc_level, runs, strict=True)]
+        final_minus_bc = [None if b is None else round(float(v[-1]) - b, 4)
+                          for b, (_, v) in zip(bc_level, runs, strict=True)]
         results.append({
             "task": task, "method": label, "seeds": len(runs), "success_at": at,
             "mean_success": {"mean": float(np.mean(per_seed_mean)), "std": float(np.std(per_seed_mean))},
             "steps_to_50": [steps_to(s, v, 0.5) for s, v in runs],
             "steps_to_80": [steps_to(s, v, 0.8) for s, v in runs],
+            "last_step": [int(s[-1]) for s, _ in runs], "bc_success": bc_level,
+            "worst_drop_below_bc": worst_drop, "final_minus_bc": final_minus_bc,
         })
     return results
 
