@@ -133,17 +133,28 @@ class RandomVariation(gym.Wrapper[Any, Any, Any, Any]):
     As the public code's ``random.choice(ml1.train_tasks)`` then ``set_task``; the choice
     comes from this wrapper's own generator (``seed``), so a training env and an
     evaluation env with different seeds see different sequences of variations.
+    ``cycle=True`` visits every variation once, in an order shuffled by ``seed``, before
+    any repeats (an evaluation of 50 episodes then covers all 50 variations).
     The variation in use is ``info["task_variation"]`` after each reset.
     """
 
-    def __init__(self, env: gym.Env[Any, Any], tasks: list[Any], seed: int) -> None:
+    def __init__(self, env: gym.Env[Any, Any], tasks: list[Any], seed: int, cycle: bool = False) -> None:
         super().__init__(env)
         self.tasks = tasks
         self.rng = np.random.default_rng(seed)
+        self.cycle = cycle
+        self._order: list[int] = []
         self.variation = 0
 
+    def _next_variation(self) -> int:
+        if not self.cycle:
+            return int(self.rng.integers(len(self.tasks)))
+        if not self._order:
+            self._order = [int(v) for v in self.rng.permutation(len(self.tasks))]
+        return self._order.pop(0)
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
-        self.variation = int(self.rng.integers(len(self.tasks)))
+        self.variation = self._next_variation()
         unwrapped: Any = self.env.unwrapped
         unwrapped.set_task(self.tasks[self.variation])
         observation, info = self.env.reset(seed=seed, options=options)
@@ -161,6 +172,7 @@ def make_metaworld_env(
     task_variation: int | None = 0,
     action_repeat: int = 1,
     variation_seed: int | None = None,
+    cycle_variations: bool = False,
 ) -> gym.Env[Any, Any]:
     """A Meta-World MT1 env with 39-value state observations.
 
@@ -177,6 +189,8 @@ def make_metaworld_env(
         action_repeat: simulator steps per agent action (the public code: 2).
         variation_seed: seed of the variation sampler when ``task_variation`` is None
             (``seed`` when None); give training and evaluation envs different ones.
+        cycle_variations: with ``task_variation=None``, visit all variations once (shuffled)
+            before repeating (for evaluation: see :class:`RandomVariation`).
     """
     RandomTaskSelectWrapper = import_metaworld().wrappers.RandomTaskSelectWrapper  # also registers the env ids
     check_task(task)
@@ -200,7 +214,8 @@ def make_metaworld_env(
         selector = selector.env
     selector.toggle_sample_tasks_on_reset(False)
     if task_variation is None:
-        env = RandomVariation(env, selector.tasks, seed if variation_seed is None else variation_seed)
+        env = RandomVariation(env, selector.tasks, seed if variation_seed is None else variation_seed,
+                              cycle=cycle_variations)
     else:
         if not 0 <= task_variation < len(selector.tasks):
             raise ValueError(f"`task_variation` must be in [0, {len(selector.tasks) - 1}], got {task_variation}")

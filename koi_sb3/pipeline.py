@@ -33,6 +33,7 @@ Example (the key states a method uses, on a small synthetic demo):
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import os
 import platform
@@ -227,7 +228,15 @@ class PeriodicEvaluation(_AtMultiplesOf):
 
 def record_evaluation(model: Any, env: Any, episodes: int, step: int, csv_path: Path,
                       on_result: Any = None) -> EvaluationResult:
-    result = evaluate_success(model, env, episodes)
+    """Evaluate and append a row to ``csv_path``; ``env`` is an env, or a function that makes a fresh one."""
+    if callable(env):
+        fresh = env()
+        try:
+            result = evaluate_success(model, fresh, episodes)
+        finally:
+            fresh.close()
+    else:
+        result = evaluate_success(model, env, episodes)
     new_file = not csv_path.exists()
     with open(csv_path, "a", newline="") as file:
         writer = csv.writer(file)
@@ -311,10 +320,17 @@ EVAL_VARIATION_SEED = 10_000  # evaluation variations are drawn from seed + this
 
 
 def make_task_env(config: TrainConfig, *, evaluation: bool = False) -> Any:
-    """The run's Meta-World env (protocol fields of ``config``); evaluation envs draw other variations."""
+    """The run's Meta-World env (protocol fields of ``config``).
+
+    An evaluation env draws its variations apart from training's and cycles through all of
+    them in a fixed shuffled order; `train` makes a fresh one for every evaluation, so each
+    evaluation of a run sees the same variations (differences between evaluations are the
+    policy's, not the draw's).
+    """
     return make_metaworld_env(config.task, config.task_seed, max_steps=config.max_episode_steps,
                               task_variation=config.task_variation, action_repeat=config.action_repeat,
-                              variation_seed=config.seed + (EVAL_VARIATION_SEED if evaluation else 0))
+                              variation_seed=config.seed + (EVAL_VARIATION_SEED if evaluation else 0),
+                              cycle_variations=evaluation)
 
 
 def build_training_env(config: TrainConfig, demos: Sequence[Demonstration], key_states: Sequence[KeyStates],
@@ -399,7 +415,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
     save_key_states(run_dir / "keystates.json", key_states)
 
     env = build_training_env(config, demos, key_states, state.get("reward_scale"))
-    eval_env = make_task_env(config, evaluation=True)
+    eval_env = functools.partial(make_task_env, config, evaluation=True)  # fresh each time: the same variations
     evaluations = run_dir / "evaluations.csv"
     on_result = None if progress is None else progress.evaluated
     if resume:

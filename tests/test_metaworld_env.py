@@ -47,3 +47,15 @@ def test_expert_demo_with_action_repeat_is_half_as_long():
     twice = record_expert_demo("drawer-open-v3", max_steps=150, render=False, action_repeat=2)
     assert once is not None and twice is not None
     assert twice.num_steps < 0.7 * once.num_steps
+
+
+def test_evaluation_envs_cycle_through_every_variation_in_the_same_order():
+    config = config_for_protocol("paper", task="drawer-open-v3", max_episode_steps=5)
+
+    def variations(env, count):
+        return [env.reset()[1]["task_variation"] for _ in range(count)]
+
+    first = variations(make_task_env(config, evaluation=True), 50)
+    assert sorted(first) == list(range(50))
+    assert variations(make_task_env(config, evaluation=True), 50) == first  # every evaluation sees the same ones
+    assert variations(make_task_env(config), 50) != first
