@@ -123,6 +123,10 @@ class KOIDDPG(DDPG):
             transitions, rewarded as the OT reward gives a demo against itself (RLPD's
             symmetric sampling; not in the public code, which has 0). Needs the env's
             :meth:`koi_sb3.KOIRewardWrapper.demo_rewards`.
+        bc_on_replay: add to the BC term the same loss toward the frozen BC policy's action
+            ``pi_bc(s)`` on the replay batch's states, so that ``lam`` holds the actor near BC
+            where it actually goes, not only on the demo's states (not in the public code; under
+            random task variations most visited states are far from the demo's).
         success_bonus: added to each step's reward in a successful episode.
         reward_info_key: the info key with the episode's rewards (see the buffer); None
             lets the learner write rewards itself.
@@ -155,6 +159,7 @@ class KOIDDPG(DDPG):
         target_noise_clip: float = 0.3,
         diagnostics_every: int = 5000,
         demo_batch_fraction: float = 0.0,
+        bc_on_replay: bool = False,
         success_bonus: float = 0.0,
         reward_info_key: str | None = "koi",
         learning_rate: float | Schedule = 1e-4,
@@ -218,6 +223,7 @@ class KOIDDPG(DDPG):
         self.diagnostics_every = diagnostics_every
         self._next_diagnostics = diagnostics_every
         self.demo_batch_fraction = demo_batch_fraction
+        self.bc_on_replay = bc_on_replay
         self._demo_transitions: ReplayBufferSamples | None = None
         self._demo_transitions_scale: float | None = None
         self._pending_demos = list(demos)
@@ -388,15 +394,24 @@ class KOIDDPG(DDPG):
             actions, demo_predictions = outputs[:batch], outputs[batch:]
         else:
             actions = self.actor(observations)
+        policy_means = actions
         if self.actor_noise_std > 0:
             noise = (th.randn_like(actions) * self.actor_noise_std).clamp(-0.3, 0.3)
             actions = straight_through_clamp(actions + noise)
         q_policy = self._q(observations, actions)
+        if use_bc and self.bc_on_replay and bc_actions is None:
+            with th.no_grad():
+                bc_actions = self.bc_actor(observations)
         lam = self.bc_weight(observations, q_policy, bc_actions)
         loss = -(1.0 - lam) * q_policy.mean()
         stats = {"lambda": float(lam), "q_policy": q_policy.detach().mean().item()}
         if use_bc and float(lam) > 0:
             bc_loss = self._bc_loss_of(self.demo_actions[demo_rows] - demo_predictions, counts / batch)
+            if self.bc_on_replay:
+                assert bc_actions is not None
+                replay_bc_loss = self._bc_loss_of(bc_actions - policy_means)
+                stats["bc_loss_replay"] = replay_bc_loss.item()
+                bc_loss = bc_loss + replay_bc_loss
             loss = loss + self.bc_alpha * lam * bc_loss
             stats["bc_loss"] = bc_loss.item()
         return loss, stats

@@ -150,6 +150,8 @@ class TrainConfig:
     """LayerNorm after every hidden layer of the Q heads (RLPD; not in the public code)."""
     demo_batch_fraction: float = 0.0
     """Share of each update's batch taken from the demo's own transitions (RLPD; the public code: 0)."""
+    bc_on_replay: bool = False
+    """Also pull the actor toward the frozen BC policy on replay states, weighted by lam (not in the public code)."""
     gradient_steps: int = 1
     """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0

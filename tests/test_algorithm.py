@@ -322,3 +322,22 @@ def test_layer_norm_critic_trains_saves_and_loads(cartpole_demo, tmp_path):
     assert loaded.demo_batch_fraction == 0.5 and th.equal(loaded.demo_states, model.demo_states)
     for a, b in zip(loaded.critic.parameters(), model.critic.parameters(), strict=True):
         assert th.equal(a, b)
+
+
+def test_bc_on_replay_adds_the_pull_toward_pi_bc_on_replay_states(cartpole_demo):
+    # lam = 1 (constant): the loss is alpha * (L_BC(demo) + L_BC toward pi_bc on the replay states).
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_weight_mode="constant",
+                    bc_constant=1.0, bc_on_replay=True, actor_noise_std=0.0, **SMALL)
+    observations = th.randn((64, 4))
+    with th.no_grad():
+        for parameter in model.bc_actor.parameters():
+            parameter.add_(0.5 * th.randn_like(parameter))
+    th.manual_seed(0)
+    loss, stats = model.actor_loss(observations)
+    with th.no_grad():
+        expected_replay = model._bc_loss_of(model.bc_actor(observations) - model.actor(observations))
+    assert stats["bc_loss_replay"] == pytest.approx(expected_replay.item(), rel=1e-5)
+    model.bc_on_replay = False
+    th.manual_seed(0)
+    loss_without, _ = model.actor_loss(observations)
+    assert loss.item() == pytest.approx(loss_without.item() + model.bc_alpha * expected_replay.item(), rel=1e-4)
