@@ -289,6 +289,36 @@ def plot(
 
 @app.command()
 @friendly_errors
+def diagnose(
+    run_dir: Annotated[Path, typer.Argument(help="A `koi-sb3 train` run directory.")],
+    out: Annotated[Path | None, typer.Option(help="PNG to write (default RUN_DIR/diagnostics.png).")] = None,
+) -> None:
+    """What the critic believed against what happened, over a run: a table and a figure (docs/training.md)."""
+    import numpy as np
+
+    from koi_sb3.plots import plot_diagnostics
+
+    if not (run_dir / "logs").is_dir():
+        raise FileNotFoundError(f"{run_dir} is not a run directory: it has no logs/ folder")
+    out = out or run_dir / "diagnostics.png"
+    data = plot_diagnostics(run_dir, out)
+    keys = [k for k in ("diag/q_data", "diag/mc_return", "diag/q_policy", "diag/q_bc", "diag/frac_policy_preferred",
+                        "diag/policy_shift", "diag/demo_mse", "train/lambda", "rollout/success_rate") if k in data]
+    table = Table("env step", *(key.split("/")[1] for key in keys))
+    steps = data["diag/q_data"][0] if "diag/q_data" in data else np.array([])
+    for step in steps:
+        cells = []
+        for key in keys:
+            at, values = data[key]
+            index = int(np.searchsorted(at, step, side="right")) - 1
+            cells.append("" if index < 0 else f"{values[index]:.3f}")
+        table.add_row(str(int(step)), *cells)
+    console.print(table)
+    console.print(f"wrote [bold]{out}[/bold]")
+
+
+@app.command()
+@friendly_errors
 def reward(
     demo: Annotated[Path, typer.Argument(help="Demo file (.npz).")],
     rollout: Annotated[Path, typer.Argument(help="A rollout in demo format (`koi-sb3 evaluate --save-rollout`).")],

@@ -26,7 +26,7 @@ def demo_file(tmp_path_factory):
     return folder / "demos.npz"
 
 
-@pytest.mark.parametrize("command", ["collect", "keystates", "train", "evaluate", "plot", "reward"])
+@pytest.mark.parametrize("command", ["collect", "keystates", "train", "evaluate", "plot", "reward", "diagnose"])
 def test_every_command_has_help(command):
     result = invoke(command, "--help")
     assert result.exit_code == 0 and "Usage" in result.output
@@ -113,6 +113,10 @@ def test_train_evaluate_reward_plot(demo_file, tmp_path):
     assert result.exit_code == 0 and "KOI" in result.output and (tmp_path / "ot.png").exists()
     result = invoke("plot", run, "--out", tmp_path / "curves.png")
     assert result.exit_code == 0 and (tmp_path / "curves.csv").exists()
+    result = invoke("diagnose", run, "--out", tmp_path / "diag.png")
+    assert result.exit_code == 0 and "diag.png" in result.output and (tmp_path / "diag.png").exists()
+    result = invoke("diagnose", tmp_path)
+    assert result.exit_code == 2 and "is not a run directory" in result.output
 
 
 class InterruptAt:
