@@ -16,7 +16,6 @@ Example:
     >>> import gymnasium as gym, numpy as np
     >>> from koi_sb3 import KOIRewardWrapper
     >>> from koi_sb3.demos import Demonstration
-from koi_sb3.networks import KOIPolicy
     >>> demo = Demonstration(np.zeros((11, 3)) + 0.5, np.zeros((10, 1)))
     >>> env = KOIRewardWrapper(gym.make("Pendulum-v1", max_episode_steps=10), [demo])
     >>> model = KOIDDPG("MlpPolicy", env, demos=[demo], learning_starts=10, batch_size=8, seed=0)
