@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -165,12 +165,20 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         """Write an episode's ``(T,)`` rewards and make its transitions sampleable.
 
         If the wrapper's episode began before this buffer saw it (a resumed run),
-        ``rewards`` is longer than the episode's rows: its last ``T`` entries are used.
+        ``rewards`` is longer than the episode's rows: its last ``T`` entries are used. If it
+        is shorter (the env was reset outside SB3), the rows before the wrapper's episode and
+        that episode's first row (whose observation SB3 took from before the reset) are dropped.
         """
         rewards = np.asarray(rewards, dtype=np.float32).reshape(-1)
         steps = len(episode.rows)
+        if len(rewards) == 0:
+            raise ValueError(f"got no rewards for an episode of {steps} stored steps")
         if len(rewards) < steps:
-            raise ValueError(f"got {len(rewards)} rewards for an episode of {steps} stored steps")
+            # The env was reset behind SB3's back (a user's `reset()` between `learn` calls): the rows
+            # before the wrapper's new episode belong to an episode that never ended, and the new
+            # episode's first row starts from SB3's stale last observation. Both stay unsampleable.
+            episode = replace(episode, rows=episode.rows[steps - len(rewards) + 1:])
+            rewards, steps = rewards[1:], len(rewards) - 1
         rewards = rewards[len(rewards) - steps:]
         if self.success_bonus and episode.is_success:
             rewards = rewards + np.float32(self.success_bonus)

@@ -341,3 +341,21 @@ def test_bc_on_replay_adds_the_pull_toward_pi_bc_on_replay_states(cartpole_demo)
     th.manual_seed(0)
     loss_without, _ = model.actor_loss(observations)
     assert loss.item() == pytest.approx(loss_without.item() + model.bc_alpha * expected_replay.item(), rel=1e-4)
+
+
+def test_a_user_reset_between_learn_calls_drops_the_partial_episode(cartpole_demo):
+    env = wrapped_cartpole(cartpole_demo, max_steps=40)
+    model = KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], learning_starts=20, batch_size=16, buffer_size=1000,
+                    seed=0)
+    model.learn(50)
+    buffer = model.replay_buffer
+    reset_at = buffer.pos  # the row SB3 fills next, from its stale last observation
+    partial_from = int(np.flatnonzero(buffer.dones[:reset_at, 0]).max()) + 1
+    assert partial_from < reset_at  # an episode was open at the reset
+    model.get_env().reset()  # behind SB3's back
+    model.learn(50, reset_num_timesteps=False)  # used to fail: "got N rewards for an episode of M stored steps"
+    ready, dones = buffer.ready[:buffer.pos, 0], buffer.dones[:buffer.pos, 0]
+    last_done = int(np.flatnonzero(dones).max())
+    assert not ready[partial_from:reset_at + 1].any()  # the partial episode and the stale first row
+    assert ready[:partial_from].all() and ready[reset_at + 1:last_done + 1].all()
+    assert np.isfinite(buffer.rewards[:buffer.pos, 0][ready]).all()
