@@ -253,12 +253,14 @@ class KOIDDPG(DDPG):
         if pending:
             self.set_demos(pending)
         self._pending_demos = []
+        self._shared_scale: float | None = None
+        self._share_reward_scale()  # a loaded model's saved scale reaches a fresh env and buffer
 
     def _excluded_save_params(self) -> list[str]:
         # Demos and the BC actor travel as torch state (below), never inside the pickled data.
         return [*super()._excluded_save_params(), "bc_actor", "demo_observations", "demo_actions", "demo_states",
                 "_pending_demos", "ot_episode_rewards", "chosen_demos", "_demo_transitions",
-                "_demo_transitions_scale"]
+                "_demo_transitions_scale", "_shared_scale"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
@@ -536,11 +538,43 @@ class KOIDDPG(DDPG):
         return stats
 
     def _reward_scale(self) -> float | None:
+        """The run's OT reward scale: the replay buffer's, else the (first) env wrapper's, else a loaded one."""
+        buffer = getattr(self, "replay_buffer", None)
+        if isinstance(buffer, EpisodeRewardReplayBuffer) and buffer.reward_scale is not None:
+            return buffer.reward_scale
         try:
             scaler = self.get_env().get_attr("scaler", [0])[0]  # type: ignore[union-attr]
         except (AttributeError, IndexError):
-            return None
-        return None if scaler.scale is None else float(scaler.scale)
+            scaler = None
+        if scaler is not None and scaler.scale is not None:
+            return float(scaler.scale)
+        return getattr(self, "reward_scale", None)
+
+    def _share_reward_scale(self) -> None:
+        """Give every env wrapper the run's reward scale (the buffer's, or the one saved with the model)."""
+        buffer = getattr(self, "replay_buffer", None)
+        saved = getattr(self, "reward_scale", None)
+        if isinstance(buffer, EpisodeRewardReplayBuffer) and buffer.reward_scale is None and saved is not None:
+            buffer.reward_scale = saved
+        scale = buffer.reward_scale if isinstance(buffer, EpisodeRewardReplayBuffer) else saved
+        env = self.get_env()
+        if scale is None or env is None or scale == getattr(self, "_shared_scale", None):
+            return
+        try:
+            env.env_method("set_reward_scale", scale)
+        except AttributeError:
+            return  # not a KOIRewardWrapper env
+        self._shared_scale = scale
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        """SB3's save; the run's OT reward scale travels with the model (``reward_scale``)."""
+        self.reward_scale = self._reward_scale()
+        super().save(path, exclude, include)
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset)
+        self._shared_scale = None
+        self._share_reward_scale()
 
     def _demo_batch(self, batch_size: int) -> ReplayBufferSamples | None:
         """``round(batch_size * demo_batch_fraction)`` demo transitions with n-step returns, or None."""
@@ -636,6 +670,12 @@ class KOIDDPG(DDPG):
         if envs_will_reset and isinstance(self.replay_buffer, EpisodeRewardReplayBuffer):
             self.replay_buffer.discard_open_episodes()
         return result
+
+    def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray,
+                          dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        if dones.any():
+            self._share_reward_scale()  # the first finished episode has just fixed the run's scale
 
     def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
         super()._update_info_buffer(infos, dones)

@@ -63,7 +63,10 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         n_steps: n-step returns (1 gives one-step TD targets).
         gamma: discount for the n-step sum.
         info_key: the final step's info key with ``{"rewards": (T,)}``
-            (:class:`koi_sb3.KOIRewardWrapper` writes ``"koi"``). None: rewards
+            (:class:`koi_sb3.KOIRewardWrapper` writes ``"koi"``). When it also holds
+            ``raw_rewards`` and ``scale`` (the wrapper's do), the buffer keeps the first
+            episode's scale as the run's (``reward_scale``) and writes ``raw_rewards * reward_scale``
+            for every env. None: rewards
             come from the learner, which takes :meth:`pop_finished_episodes` and
             calls :meth:`write_episode_rewards`.
         success_bonus: added to every step of an episode whose final info has
@@ -101,6 +104,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         self._open_rows: list[list[int]] = [[] for _ in range(self.n_envs)]
         self._finished: list[FinishedEpisode] = []
         self._recent: deque[FinishedEpisode] = deque(maxlen=20)  # rewarded episodes, for diagnostics
+        self.reward_scale: float | None = None  # the run's OT reward scale, from the first finished episode
         self._cached_actions: np.ndarray | None = None  # (buffer_size, n_envs, action_dim), made on first use
         self._cache_valid = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
 
@@ -112,6 +116,8 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             self._cache_valid = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         if "_recent" not in state:
             self._recent = deque(maxlen=20)
+        if "reward_scale" not in state:
+            self.reward_scale = None
 
     @property
     def num_ready(self) -> int:
@@ -154,7 +160,22 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
                 f"an episode ended without info[{self.info_key!r}]: wrap the env in KOIRewardWrapper "
                 "(or create the buffer with info_key=None and write rewards from the learner)"
             )
-        self.write_episode_rewards(episode, np.asarray(info[self.info_key]["rewards"]))
+        payload = info[self.info_key]
+        rewards = np.asarray(payload["rewards"])
+        if "raw_rewards" in payload and "scale" in payload:
+            # One scale per run: the first episode's, whichever env ran it (each env's wrapper would
+            # otherwise fix its own from its own first episode).
+            if self.reward_scale is None:
+                self.reward_scale = float(payload["scale"])
+            rewards = np.asarray(payload["raw_rewards"], dtype=np.float64) * self.reward_scale
+        if 0 < len(rewards) < len(episode.rows):
+            # The env was reset behind SB3's back (a user's `reset()` between `learn` calls): the rows
+            # before the wrapper's new episode belong to an episode that never ended, and the new
+            # episode's first row starts from SB3's stale last observation. Both stay unsampleable.
+            episode = replace(episode, rows=episode.rows[len(episode.rows) - len(rewards) + 1:])
+            rewards = rewards[1:]
+        if len(episode.rows):
+            self.write_episode_rewards(episode, rewards)
 
     def pop_finished_episodes(self) -> list[FinishedEpisode]:
         """Episodes that ended since the last call and wait for rewards (``info_key=None`` only)."""
@@ -165,20 +186,14 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         """Write an episode's ``(T,)`` rewards and make its transitions sampleable.
 
         If the wrapper's episode began before this buffer saw it (a resumed run),
-        ``rewards`` is longer than the episode's rows: its last ``T`` entries are used. If it
-        is shorter (the env was reset outside SB3), the rows before the wrapper's episode and
-        that episode's first row (whose observation SB3 took from before the reset) are dropped.
+        ``rewards`` is longer than the episode's rows: its last ``T`` entries are used. (Rewards
+        from the wrapper that are shorter, after a reset outside SB3, are handled before this:
+        the rows before the wrapper's episode and its first row are dropped.)
         """
         rewards = np.asarray(rewards, dtype=np.float32).reshape(-1)
         steps = len(episode.rows)
-        if len(rewards) == 0:
-            raise ValueError(f"got no rewards for an episode of {steps} stored steps")
         if len(rewards) < steps:
-            # The env was reset behind SB3's back (a user's `reset()` between `learn` calls): the rows
-            # before the wrapper's new episode belong to an episode that never ended, and the new
-            # episode's first row starts from SB3's stale last observation. Both stay unsampleable.
-            episode = replace(episode, rows=episode.rows[steps - len(rewards) + 1:])
-            rewards, steps = rewards[1:], len(rewards) - 1
+            raise ValueError(f"got {len(rewards)} rewards for an episode of {steps} stored steps")
         rewards = rewards[len(rewards) - steps:]
         if self.success_bonus and episode.is_success:
             rewards = rewards + np.float32(self.success_bonus)

@@ -148,3 +148,9 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
             raise RuntimeError("the reward scale is set by the first episode; no demo rewards before it ends")
         return [(self.rewarder(self._featurize(states)).rewards * self.scaler.scale).astype(np.float32)
                 for states in self._demo_states]
+
+    def set_reward_scale(self, scale: float) -> None:
+        """Use this reward scale from now on (the learner's run-wide one, or a saved one)."""
+        if not np.isfinite(scale) or scale <= 0:
+            raise ValueError(f"the reward scale must be a finite number > 0, got {scale}")
+        self.scaler.scale = float(scale)

@@ -359,3 +359,44 @@ def test_a_user_reset_between_learn_calls_drops_the_partial_episode(cartpole_dem
     assert not ready[partial_from:reset_at + 1].any()  # the partial episode and the stale first row
     assert ready[:partial_from].all() and ready[reset_at + 1:last_done + 1].all()
     assert np.isfinite(buffer.rewards[:buffer.pos, 0][ready]).all()
+
+
+def test_one_reward_scale_per_run_shared_by_every_env(cartpole_demo):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class RawRewards(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.raw = []
+
+        def _on_step(self):
+            for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
+                if done:
+                    self.raw.append(info["koi"]["raw_rewards"])
+            return True
+
+    envs = DummyVecEnv([lambda k=k: wrapped_cartpole(cartpole_demo, max_steps=20 + 7 * k) for k in range(4)])
+    model = KOIDDPG("MlpPolicy", envs, demos=[cartpole_demo], learning_starts=10_000, batch_size=16,
+                    buffer_size=2000, seed=0)
+    recorder = RawRewards()
+    model.learn(400, callback=recorder)
+    scale = model.replay_buffer.reward_scale
+    assert scale > 0 and envs.get_attr("scaler")[0].scale == scale
+    assert all(scaler.scale == scale for scaler in envs.get_attr("scaler"))
+    assert float(recorder.raw[0].sum()) * scale == pytest.approx(-10.0, rel=1e-5)  # the first episode sums to -10
+    stored = model.replay_buffer.rewards[model.replay_buffer.ready]
+    raw = np.concatenate(recorder.raw)
+    assert stored.sum() == pytest.approx(raw.sum() * scale, rel=1e-4)  # every episode, every env: raw x one scale
+
+
+def test_the_reward_scale_is_saved_with_the_model(cartpole_demo, tmp_path):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
+    model.learn(100)
+    scale = model.replay_buffer.reward_scale
+    model.save(tmp_path / "m.zip")
+    fresh = wrapped_cartpole(cartpole_demo)
+    assert fresh.scaler.scale is None
+    loaded = KOIDDPG.load(tmp_path / "m.zip", env=fresh)
+    assert fresh.scaler.scale == scale and loaded.replay_buffer.reward_scale == scale
+    loaded.learn(60, reset_num_timesteps=False)
+    assert fresh.scaler.scale == scale  # not re-fixed by the fresh wrapper's first episode
