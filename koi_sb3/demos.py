@@ -69,6 +69,14 @@ class Demonstration:
             )
         if actions.shape[0] < 1:
             raise ValueError("a demonstration needs at least one action")
+        for name, array in (("observations", obs), ("actions", actions)):
+            if array.dtype.kind not in "biuf":
+                raise ValueError(f"`{name}` must be numeric, got dtype {array.dtype}")
+            bad = ~np.isfinite(array)
+            if bad.any():
+                row, column = (int(i) for i in np.argwhere(bad)[0])
+                raise ValueError(f"`{name}` must be finite: row {row}, column {column} is {array[row, column]} "
+                                 f"({int(bad.sum())} non-finite values in all)")
         if self.frames is not None:
             frames = np.asarray(self.frames)
             if frames.ndim != 4 or frames.shape[0] != obs.shape[0] or frames.shape[-1] != 3:
@@ -126,10 +134,13 @@ def load_demos(path: str | os.PathLike[str]) -> list[Demonstration]:
         prefix = f"demo{k}/"
         infos = {name[len(prefix + "info/"):]: values for name, values in arrays.items()
                  if name.startswith(prefix + "info/")}
-        demos.append(Demonstration(
-            observations=arrays[prefix + "observations"],
-            actions=arrays[prefix + "actions"],
-            frames=arrays.get(prefix + "frames"),
-            infos=infos,
-        ))
+        try:
+            demos.append(Demonstration(
+                observations=arrays[prefix + "observations"],
+                actions=arrays[prefix + "actions"],
+                frames=arrays.get(prefix + "frames"),
+                infos=infos,
+            ))
+        except (ValueError, KeyError) as error:
+            raise ValueError(f"{path}: demo {k} is not valid: {error}") from error
     return demos

@@ -72,3 +72,19 @@ def test_load_errors(tmp_path):
     np.savez(tmp_path / "other.npz", x=np.zeros(2))
     with pytest.raises(ValueError, match="expected format"):
         load_demos(tmp_path / "other.npz")
+
+
+@pytest.mark.parametrize("field", ["observations", "actions"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_demos_are_rejected_with_the_first_bad_entry(tmp_path, field, bad):
+    observations, actions = np.zeros((6, 3)), np.zeros((5, 2))
+    target = observations if field == "observations" else actions
+    target[3, 1] = bad
+    with pytest.raises(ValueError, match=f"`{field}` must be finite: row 3, column 1"):
+        Demonstration(observations, actions)
+    # The same file written by someone else (np.savez, not save_demos) fails to load, naming the file.
+    path = tmp_path / "bad.npz"
+    np.savez(path, format=np.array("koi-sb3-demos/1"), num_demos=np.array(1),
+             **{"demo0/observations": observations, "demo0/actions": actions})
+    with pytest.raises(ValueError, match=f"{path}: demo 0 is not valid: `{field}` must be finite"):
+        load_demos(path)
