@@ -400,3 +400,34 @@ def test_the_reward_scale_is_saved_with_the_model(cartpole_demo, tmp_path):
     assert fresh.scaler.scale == scale and loaded.replay_buffer.reward_scale == scale
     loaded.learn(60, reset_num_timesteps=False)
     assert fresh.scaler.scale == scale  # not re-fixed by the fresh wrapper's first episode
+
+
+@pytest.mark.parametrize("lam", [0.3, 1.0])
+def test_actor_loss_matches_its_formula_at_a_fixed_lambda(cartpole_demo, lam):
+    from koi_sb3.algorithm import straight_through_clamp
+
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_weight_mode="constant",
+                    bc_constant=lam, **SMALL)
+    # One repeated demo row, so the drawn demo batch cannot change the BC term.
+    model.demo_observations = th.full((7, 4), 0.1)
+    model.demo_actions = th.full((7, 1), 0.5)
+    observations = th.randn((32, 4))
+    th.manual_seed(0)
+    loss, _ = model.actor_loss(observations)
+    th.manual_seed(0)  # the same draws: the demo rows, then the action noise
+    th.randint(7, (32,))
+    actions = model.actor(observations)
+    actions = straight_through_clamp(actions + (th.randn_like(actions) * 0.1).clamp(-0.3, 0.3))
+    q = model._q(observations, actions).mean()
+    std = 0.1
+    error = model.demo_actions[:1] - model.actor(model.demo_observations[:1])
+    bc = (error.pow(2) / (2 * std**2) + np.log(std) + 0.5 * np.log(2 * np.pi)).sum()
+    assert loss.item() == pytest.approx((-(1 - lam) * q + model.bc_alpha * lam * bc).item(), rel=1e-5)
+    if lam == 1.0:  # no gradient through Q: the actor's gradient is the BC term's alone
+        model.actor.zero_grad()
+        model.actor_loss(observations)[0].backward()
+        from_loss = [p.grad.clone() for p in model.actor.parameters()]
+        model.actor.zero_grad()
+        (model.bc_alpha * bc).backward()
+        for a, b in zip(from_loss, (p.grad for p in model.actor.parameters()), strict=True):
+            assert th.allclose(a, b, atol=1e-7)

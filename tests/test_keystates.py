@@ -190,3 +190,16 @@ def test_load_rejects_a_mismatched_demo(tmp_path):
         load_key_states(tmp_path / "k.json", [demo_with(num_states=21)])
     with pytest.raises(FileNotFoundError, match="koi-sb3 keystates"):
         load_key_states(tmp_path / "none.json")
+
+
+def test_the_paper_amplitudes_are_pinned():
+    from koi_sb3.keystates.marginal import PRESETS
+
+    for preset in PRESETS.values():
+        assert (preset.semantic_amplitude, preset.goal_amplitude, preset.motion_amplitude) == (0.15, 0.35, 0.05)
+    # And they are what koi_weights uses: the public-code mixture at its peaks, by hand.
+    n, variance = 200, 10.0
+    weights = koi_weights(n, semantic=(50, 150), motion=(100,))
+    peak = 1 / np.sqrt(2 * np.pi * variance)
+    unnormalised = np.array([1 / n + 0.15 * peak, 1 / n + 0.35 * peak])
+    assert weights[[50, 150]] / weights[[50, 150]].sum() == pytest.approx(unnormalised / unnormalised.sum(), rel=1e-3)

@@ -190,3 +190,14 @@ def test_real_metaworld_expert_episode_gets_koi_rewards():
     _, _, still = run_episode(env, lambda o: np.zeros(4))
     assert info["koi"]["rewards"].shape == (150,) and info["is_success"]
     assert info["koi"]["rewards"].sum() > still["koi"]["rewards"].sum()
+
+
+def test_default_reward_scale_makes_the_first_episode_sum_to_minus_ten(cartpole_demo):
+    env = KOIRewardWrapper(ContinuousCartPole(max_steps=30), [cartpole_demo])  # every default
+    env.reset(seed=1)
+    done = False
+    while not done:
+        _, _, terminated, truncated, info = env.step(np.array([0.1]))
+        done = terminated or truncated
+    assert float(info["koi"]["rewards"].sum()) == pytest.approx(-10.0, rel=1e-5)
+    assert np.allclose(info["koi"]["rewards"], info["koi"]["scale"] * info["koi"]["raw_rewards"], rtol=1e-6)
