@@ -232,6 +232,13 @@ class KOIDDPG(DDPG):
     # ---- model set-up, saving -----------------------------------------------------------------
 
     def _setup_model(self) -> None:
+        normalizer = getattr(self, "_vec_normalize_env", None)
+        if normalizer is not None and normalizer.norm_reward:
+            # Its return statistics would come from the wrapper's per-step placeholders (0), and
+            # the OT rewards written at the episode's end would be divided by their tiny std.
+            raise ValueError("KOIDDPG cannot learn from VecNormalize(norm_reward=True): the OT rewards arrive at "
+                             "the episode's end, after VecNormalize has seen only 0 placeholders; use "
+                             "VecNormalize(env, norm_reward=False) (observation normalisation works)")
         super()._setup_model()
         if not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"KOIDDPG needs a Box action space, got {self.action_space}")

@@ -35,7 +35,7 @@ from koi_sb3.rewards import OTRewarder, RewardScaler
 __all__ = ["KOIRewardWrapper"]
 
 
-class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
+class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
     """Buffers each episode and, at its end, computes KOI (or ROT) rewards with OT.
 
     Args:
@@ -70,6 +70,9 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
         max_iter: int = 100,
         info_key: str = "koi",
     ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self, demos=demos, expert_weights=expert_weights, featurizer=featurizer, reward_scale=reward_scale,
+            step_reward=step_reward, reg=reg, max_iter=max_iter, info_key=info_key)
         super().__init__(env)
         if len(demos) == 0:
             raise ValueError("KOIRewardWrapper needs at least one demonstration in `demos`")

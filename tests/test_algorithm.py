@@ -431,3 +431,14 @@ def test_actor_loss_matches_its_formula_at_a_fixed_lambda(cartpole_demo, lam):
         (model.bc_alpha * bc).backward()
         for a, b in zip(from_loss, (p.grad for p in model.actor.parameters()), strict=True):
             assert th.allclose(a, b, atol=1e-7)
+
+
+def test_vecnormalize_with_reward_normalisation_is_refused(cartpole_demo):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = DummyVecEnv([lambda: wrapped_cartpole(cartpole_demo)])
+    with pytest.raises(ValueError, match="norm_reward=True"):
+        KOIDDPG("MlpPolicy", VecNormalize(env), demos=[cartpole_demo], **SMALL)
+    model = KOIDDPG("MlpPolicy", VecNormalize(env, norm_reward=False), demos=[cartpole_demo], **SMALL)
+    model.learn(100)
+    assert np.isfinite(model.replay_buffer.rewards[model.replay_buffer.ready]).all()

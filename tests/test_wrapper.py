@@ -201,3 +201,11 @@ def test_default_reward_scale_makes_the_first_episode_sum_to_minus_ten(cartpole_
         done = terminated or truncated
     assert float(info["koi"]["rewards"].sum()) == pytest.approx(-10.0, rel=1e-5)
     assert np.allclose(info["koi"]["rewards"], info["koi"]["scale"] * info["koi"]["raw_rewards"], rtol=1e-6)
+
+
+def test_check_env_passes_on_a_registered_env(cartpole_demo):
+    # gymnasium's checker rebuilds the env from its recorded constructor arguments.
+    env = KOIRewardWrapper(gym.make("Pendulum-v1", max_episode_steps=20),
+                           [Demonstration(np.zeros((11, 3)) + 0.5, np.zeros((10, 1)))])
+    check_env(env, skip_render_check=True)
+    assert env.spec is not None and env.spec.additional_wrappers[-1].name == "KOIRewardWrapper"
