@@ -105,8 +105,10 @@ def collect(
                                                "(paper: 2, fixed-variation: 1).")] = 2,
 ) -> None:
     """Record scripted-expert demos (with frames) into OUT/demos.npz."""
+    from koi_sb3.metaworld_env import check_task
     from koi_sb3.pipeline import collect_demos
 
+    check_task(task)  # before the folder exists: a bad task leaves nothing behind
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
@@ -221,6 +223,9 @@ def train(
     from koi_sb3.metaworld_env import check_task
 
     check_task(config.task)
+    if config.method != "bc" and not resume and config.steps <= config.learning_starts:
+        errors.print(f"[yellow]warning:[/yellow] --steps {config.steps} is not above learning_starts "
+                     f"{config.learning_starts}: the run makes no update (lower it with --set learning_starts=N)")
     display = TrainingProgress(console)
     try:
         result = run_training(config, run_dir, resume=resume, progress=display)
@@ -253,6 +258,8 @@ def evaluate(
 
     if not model.is_file():
         raise FileNotFoundError(f"model file {model} does not exist")
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
     run_dir = model.parent.parent if model.parent.name == "checkpoints" else model.parent
     config = load_run_config(run_dir) if (run_dir / "config.json").is_file() else TrainConfig()
     config = replace(config, task=task) if task else config
@@ -334,6 +341,9 @@ def reward(
     from koi_sb3.keystates import key_states_path, load_key_states
     from koi_sb3.plots import plot_reward_comparison
 
+    if not rollout.is_file():
+        raise FileNotFoundError(f"rollout file {rollout} does not exist (save one with `koi-sb3 evaluate MODEL "
+                                f"--save-rollout {rollout}`)")
     demos, rollouts = load_demos(demo), load_demos(rollout)
     keys = load_key_states(keystates_file or key_states_path(demo), demos)
     featurizer = None if raw_features else Standardizer.fit([d.observations for d in demos])

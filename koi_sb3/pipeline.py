@@ -186,6 +186,8 @@ def record_rollout(model: Any, env: Any) -> tuple[Demonstration, float, bool]:
 
 def evaluate_success(model: Any, env: Any, episodes: int) -> EvaluationResult:
     """Run ``episodes`` deterministic episodes of ``model`` in a gymnasium ``env``."""
+    if episodes < 1:
+        raise ValueError(f"the number of evaluation episodes must be >= 1, got {episodes}")
     outcomes = [record_rollout(model, env) for _ in range(episodes)]
     successes, returns = tuple(o[2] for o in outcomes), tuple(o[1] for o in outcomes)
     return EvaluationResult(float(np.mean(successes)), float(np.mean(returns)), successes, returns)

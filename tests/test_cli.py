@@ -38,6 +38,20 @@ def test_unknown_task_lists_valid_ones(tmp_path):
     assert "unknown Meta-World task 'drawer-opn-v3'" in result.output and "drawer-open-v3" in result.output
 
 
+def test_small_bad_inputs(tmp_path, demo_file):
+    result = invoke("collect", "--task", "drawer-opn-v3", "--out", tmp_path / "new")
+    assert result.exit_code == 2 and not (tmp_path / "new").exists()
+    result = invoke("reward", demo_file, tmp_path / "nope.npz")
+    assert result.exit_code == 2 and "rollout file" in result.output and "demo file" not in result.output
+    model = tmp_path / "model.zip"
+    model.write_bytes(b"")
+    result = invoke("evaluate", model, "--episodes", "0")
+    assert result.exit_code == 2 and "--episodes must be >= 1" in result.output
+    result = invoke("train", "--steps", "100", "--out", tmp_path / "r", "--demos", demo_file, "--bc-steps", "1",
+                    "--eval-episodes", "1", "--set", "max_episode_steps=50")
+    assert result.exit_code == 0 and "makes no update" in result.output
+
+
 def test_unwritable_output_is_named(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
