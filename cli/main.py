@@ -193,6 +193,8 @@ def train(
                                                       "(see `--dry-run` for all of them).")] = None,
     dry_run: Annotated[bool, typer.Option(help="Print the resolved config as JSON and exit.")] = False,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
+    keep_buffer: Annotated[bool, typer.Option(help="Keep the replay buffer (about 100 MB) once the run has "
+                                              "finished; it is deleted otherwise.")] = False,
 ) -> None:
     """Collect (or load) demos, compute key states, BC-pretrain, fine-tune with KOIDDPG, evaluate, plot."""
     from koi_sb3_cli.progress import TrainingProgress
@@ -209,7 +211,7 @@ def train(
         semantic=semantic, semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags),
         motion=motion, marginal=marginal, vlm_model=model, vlm_base_url=base_url,
         vlm_subgoals=parse_subgoals(subgoals), net_arch=(1024, 1024) if paper_network else (256, 256),
-        **{key: value for key, value in given.items() if value is not None},
+        **{key: value for key, value in given.items() if value is not None}, keep_replay_buffer=keep_buffer,
     )
     overrides = dict(parse_setting(s) for s in setting or [])
     if overrides:

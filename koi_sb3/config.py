@@ -166,6 +166,8 @@ class TrainConfig:
     """Episodes per evaluation (deterministic policy, success at the final step; the public code's 50)."""
     checkpoint_every: int = 10_000
     """Env steps between checkpoints."""
+    keep_replay_buffer: bool = False
+    """Keep checkpoints/latest_replay_buffer.pkl once the run has finished (it is deleted otherwise)."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:

@@ -11,7 +11,8 @@ Layout of a run directory::
     evaluations.csv        step, success_rate, mean_return, episodes
     logs/from_step_N/      SB3 logger output (progress.csv; TensorBoard when installed),
                            one folder per segment of a resumed run
-    checkpoints/           latest.zip, latest_replay_buffer.pkl, state.json
+    checkpoints/           latest.zip, state.json; latest_replay_buffer.pkl until the run
+                           finishes (kept with keep_replay_buffer)
     final_model.zip        the trained KOIDDPG
     learning_curve.png     success rate against env steps (the BC level dotted)
     diagnostics.png        critic against returns, lam, demo MSE (see docs/training.md)
@@ -423,7 +424,11 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
     on_result = None if progress is None else progress.evaluated
     if resume:
         model = KOIDDPG.load(run_dir / "checkpoints" / "latest.zip", env=env)
-        model.load_replay_buffer(run_dir / "checkpoints" / "latest_replay_buffer.pkl")
+        buffer_path = run_dir / "checkpoints" / "latest_replay_buffer.pkl"
+        if buffer_path.is_file():
+            model.load_replay_buffer(buffer_path)
+        elif model.num_timesteps < config.steps:
+            raise FileNotFoundError(f"cannot resume: {buffer_path} is missing")
         model.set_logger(_make_logger(run_dir, model.num_timesteps))
         _drop_evaluations_after(evaluations, model.num_timesteps)
     else:
@@ -458,6 +463,9 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
     if model.num_timesteps % config.eval_every:  # the periodic evaluation did not land on the last step
         last = record_evaluation(model, eval_env, config.eval_episodes, model.num_timesteps, evaluations, on_result)
     save_checkpoint(model, run_dir, env)
+    if not config.keep_replay_buffer:
+        # The run is complete: nothing will resume it, and the buffer is most of its size on disk.
+        (run_dir / "checkpoints" / "latest_replay_buffer.pkl").unlink(missing_ok=True)
     return _finish(model, run_dir, last, interrupted=False)
 
 

@@ -84,6 +84,8 @@ def test_protocol_presets_and_explicit_options():
     fixed = json.loads(invoke("train", "--protocol", "fixed-variation", "--bc-steps", "300", "--dry-run").output)
     assert fixed["task_variation"] == 0 and fixed["action_repeat"] == 1 and fixed["bc_weight_mode"] == "linear"
     assert fixed["bc_steps"] == 300  # an explicit option wins over the preset
+    assert paper["keep_replay_buffer"] is False
+    assert json.loads(invoke("train", "--keep-buffer", "--dry-run").output)["keep_replay_buffer"] is True
     result = invoke("train", "--protocol", "papr", "--dry-run")
     assert result.exit_code == 2 and "unknown --protocol 'papr'" in result.output and "fixed-variation" in result.output
 
@@ -116,6 +118,7 @@ def test_train_evaluate_reward_plot(demo_file, tmp_path):
         assert (run / name).exists(), name
     steps = [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())]
     assert steps == [0, 200, 400]
+    assert not (run / "checkpoints" / "latest_replay_buffer.pkl").exists()  # finished: nothing will resume it
     again = invoke("train", "--steps", "400", "--out", run, "--demos", demo_file)
     assert again.exit_code == 2 and "already holds a run" in again.output
 
