@@ -203,3 +203,32 @@ def test_the_paper_amplitudes_are_pinned():
     peak = 1 / np.sqrt(2 * np.pi * variance)
     unnormalised = np.array([1 / n + 0.15 * peak, 1 / n + 0.35 * peak])
     assert weights[[50, 150]] / weights[[50, 150]].sum() == pytest.approx(unnormalised / unnormalised.sum(), rel=1e-3)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"index_base": 1}, "index_base must be 0"),
+    ({"weights": "negative"}, "finite and >= 0"),
+    ({"weights": "nan"}, "finite and >= 0"),
+    ({"weights": "null"}, "only numbers"),
+    ({"weights": "sum155"}, "must sum to 1"),
+    ({"weights": "short"}, "entries but the demo has"),
+])
+def test_load_key_states_checks_index_base_and_weights(tmp_path, change, message):
+    from koi_sb3.keystates import KeyStates, load_key_states, save_key_states
+
+    demo = Demonstration(np.cumsum(np.ones((21, 2)), axis=0), np.zeros((20, 1)))
+    path = tmp_path / "keys.json"
+    save_key_states(path, [KeyStates(semantic=(10, 20), motion=(), weights=koi_weights(21, (10, 20)))])
+    payload = json.loads(path.read_text())
+    weights = payload["demos"][0]["weights"]
+    if "index_base" in change:
+        payload["index_base"] = change["index_base"]
+    else:
+        weights = {"negative": [-w for w in weights], "nan": [float("nan")] + weights[1:],
+                   "null": [None] + weights[1:], "sum155": [155 * w for w in weights],
+                   "short": list(np.asarray(weights[:-1]) / sum(weights[:-1]))}[change["weights"]]
+        payload["demos"][0]["weights"] = weights
+    path.write_text(json.dumps(payload))
+    with pytest.raises(ValueError, match=message) as raised:
+        load_key_states(path, [demo])
+    assert str(path) in str(raised.value)

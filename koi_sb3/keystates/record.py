@@ -166,10 +166,36 @@ def load_key_states(path: str | os.PathLike[str], demos: Sequence[Demonstration]
         payload = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as error:
         raise ValueError(f"{path} is not valid JSON: {error}") from error
-    if payload.get("format") != FORMAT:
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path} is not a koi-sb3 key-state file: expected format {FORMAT!r}")
-    entries = payload["demos"]
+    if payload.get("index_base") != 0:
+        raise ValueError(f"{path}: index_base must be 0 (key-state indices are 0-based), got "
+                         f"{payload.get('index_base')!r}")
+    entries = payload.get("demos")
+    if not isinstance(entries, list):
+        raise ValueError(f"{path}: `demos` must be a list of key-state entries")
     if demos is not None and len(entries) != len(demos):
         raise ValueError(f"{path} holds key states for {len(entries)} demos but {len(demos)} were given")
-    return [KeyStates.from_json(entry, None if demos is None else demos[i].num_states)
-            for i, entry in enumerate(entries)]
+    loaded = []
+    for i, entry in enumerate(entries):
+        try:
+            if not isinstance(entry, dict):
+                raise ValueError("an entry must be a JSON object")
+            _check_weights(entry.get("weights"))
+            loaded.append(KeyStates.from_json(entry, None if demos is None else demos[i].num_states))
+        except (ValueError, KeyError, TypeError) as error:
+            raise ValueError(f"{path}: demo {i}: {error}") from error
+    return loaded
+
+
+def _check_weights(weights: Any) -> None:
+    """A marginal: a non-empty list of finite, non-negative numbers summing to 1."""
+    if not isinstance(weights, list) or not weights:
+        raise ValueError("`weights` must be a non-empty list of numbers")
+    if not all(isinstance(w, int | float) and not isinstance(w, bool) for w in weights):
+        raise ValueError("`weights` must hold only numbers (null, strings and booleans are not weights)")
+    array = np.asarray(weights, dtype=np.float64)
+    if not np.isfinite(array).all() or (array < 0).any():
+        raise ValueError("`weights` must be finite and >= 0")
+    if abs(float(array.sum()) - 1.0) > 1e-6:
+        raise ValueError(f"`weights` must sum to 1 (a marginal), got {float(array.sum()):.6g}")
