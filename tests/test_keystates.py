@@ -224,8 +224,8 @@ def test_load_key_states_checks_index_base_and_weights(tmp_path, change, message
     if "index_base" in change:
         payload["index_base"] = change["index_base"]
     else:
-        weights = {"negative": [-w for w in weights], "nan": [float("nan")] + weights[1:],
-                   "null": [None] + weights[1:], "sum155": [155 * w for w in weights],
+        weights = {"negative": [-w for w in weights], "nan": [float("nan"), *weights[1:]],
+                   "null": [None, *weights[1:]], "sum155": [155 * w for w in weights],
                    "short": list(np.asarray(weights[:-1]) / sum(weights[:-1]))}[change["weights"]]
         payload["demos"][0]["weights"] = weights
     path.write_text(json.dumps(payload))
