@@ -52,6 +52,8 @@ def friendly_errors(command: F) -> F:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return command(*args, **kwargs)
+        except typer.Exit:
+            raise  # a command's own exit status (typer.Exit is a RuntimeError)
         except (ValueError, KeyError, FileNotFoundError, FileExistsError) as error:
             errors.print(f"[red]error:[/red] {error}")
             raise typer.Exit(2) from error
@@ -231,6 +233,11 @@ def train(
     display = TrainingProgress(console)
     try:
         result = run_training(config, run_dir, resume=resume, progress=display)
+    except KeyboardInterrupt:
+        display.stop()
+        errors.print(f"[yellow]interrupted[/yellow] before fine-tuning began: nothing to resume yet; run the same "
+                     f"command again to start {run_dir} afresh")
+        raise typer.Exit(130) from None
     finally:
         display.stop()
     if result.interrupted:

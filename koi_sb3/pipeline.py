@@ -392,18 +392,20 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
 
         torch.set_num_threads(config.torch_threads)
     state: dict[str, Any] = {}
+    state_path = run_dir / "checkpoints" / "state.json"
     if resume:
         if not config_path.is_file():
             raise FileNotFoundError(f"cannot resume: {config_path} does not exist")
         config = config_from_json(json.loads(config_path.read_text()))
-        state_path = run_dir / "checkpoints" / "state.json"
-        if not state_path.is_file():
-            raise FileNotFoundError(f"cannot resume: no checkpoint in {run_dir / 'checkpoints'}")
-        state = json.loads(state_path.read_text())
-    else:
-        if config_path.exists():
+        if state_path.is_file():
+            state = json.loads(state_path.read_text())
+        else:  # it never reached its first checkpoint: --resume starts it with its own config
+            resume = False
+    if not resume:
+        if (run_dir / "final_model.zip").exists() or state_path.is_file():
             raise FileExistsError(f"{run_dir} already holds a run: pass --resume to continue it, or another --out")
         check_task(config.task)
+        _clear_unstarted_run(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(config_path, resolved_config_json(config) + "\n")
 
@@ -467,6 +469,17 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
         # The run is complete: nothing will resume it, and the buffer is most of its size on disk.
         (run_dir / "checkpoints" / "latest_replay_buffer.pkl").unlink(missing_ok=True)
     return _finish(model, run_dir, last, interrupted=False)
+
+
+def _clear_unstarted_run(run_dir: Path) -> None:
+    """Remove what an attempt that stopped before its first checkpoint left (its demos stay: they are whole)."""
+    for name in ("config.json", "keystates.json", "evaluations.csv", "learning_curve.png", "diagnostics.png"):
+        (run_dir / name).unlink(missing_ok=True)
+    logs = run_dir / "logs"
+    if logs.is_dir():
+        for path in sorted(logs.rglob("*"), reverse=True):
+            path.unlink() if path.is_file() else path.rmdir()
+        logs.rmdir()
 
 
 class _ProgressCallback(BaseCallback):

@@ -181,3 +181,38 @@ def test_missing_gl_library_names_the_debian_packages(tmp_path):
     assert result.returncode == 1
     assert "apt-get install libegl1 libgl1 libegl-mesa0" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_interrupted_or_failed_starts_can_be_run_again(demo_file, tmp_path, monkeypatch):
+    from koi_sb3 import KOIDDPG
+
+    run = tmp_path / "run"
+    command = ["train", "--steps", "300", "--out", run, "--demos", demo_file, *TINY]
+    missing = invoke("train", "--out", run, "--demos", tmp_path / "nope.npz", *TINY)
+    assert missing.exit_code == 2 and "does not exist" in missing.output
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:  # Ctrl-C during BC pretraining
+        patch.setattr(KOIDDPG, "pretrain_bc", interrupt)
+        stopped = invoke(*command)
+    assert stopped.exit_code == 130 and "run the same command again" in stopped.output
+    assert "error" not in stopped.output
+    assert invoke("train", "--out", run, "--resume", "--dry-run").exit_code == 0
+    again = invoke(*command)
+    assert again.exit_code == 0, again.output
+    steps = [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())]
+    assert steps == [0, 200, 300]  # nothing left over from the attempts
+
+
+def test_ctrl_c_during_fine_tuning_exits_130_with_one_message(demo_file, tmp_path, monkeypatch):
+    from koi_sb3_cli.progress import TrainingProgress
+
+    def advance(self, step):
+        if step >= 150:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(TrainingProgress, "advance", advance)
+    result = invoke("train", "--steps", "300", "--out", tmp_path / "run", "--demos", demo_file, *TINY)
+    assert result.exit_code == 130 and "--resume" in result.output and "error" not in result.output
