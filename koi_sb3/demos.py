@@ -27,6 +27,8 @@ Example:
 from __future__ import annotations
 
 import os
+import zipfile
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -124,13 +126,18 @@ def load_demos(path: str | os.PathLike[str]) -> list[Demonstration]:
         raise FileNotFoundError(f"demo file {path} does not exist")
     try:
         with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):  # a .npy array, not an .npz archive
+                raise ValueError("it holds a single array, not an .npz archive")
             arrays = {name: data[name] for name in data.files}
-    except (ValueError, OSError) as error:
-        raise ValueError(f"{path} is not a koi-sb3 demo file (.npz): {error}") from error
+    except (ValueError, OSError, EOFError, TypeError, KeyError, zipfile.BadZipFile, zlib.error) as error:
+        raise ValueError(f"{path} is not a koi-sb3 demo file (.npz): {type(error).__name__}: {error}") from error
     if str(arrays.get("format", "")) != FORMAT:
         raise ValueError(f"{path} is not a koi-sb3 demo file: expected format {FORMAT!r}")
+    count = arrays.get("num_demos")
+    if count is None or count.shape != () or count.dtype.kind not in "iu" or int(count) < 1:
+        raise ValueError(f"{path}: `num_demos` must be an integer >= 1, got {None if count is None else count!r}")
     demos = []
-    for k in range(int(arrays["num_demos"])):
+    for k in range(int(count)):
         prefix = f"demo{k}/"
         infos = {name[len(prefix + "info/"):]: values for name, values in arrays.items()
                  if name.startswith(prefix + "info/")}

@@ -164,8 +164,8 @@ def load_key_states(path: str | os.PathLike[str], demos: Sequence[Demonstration]
         raise FileNotFoundError(f"key-state file {path} does not exist (compute it with `koi-sb3 keystates`)")
     try:
         payload = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path} is not valid JSON: {error}") from error
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as error:
+        raise ValueError(f"{path} is not valid UTF-8 JSON: {error}") from error
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path} is not a koi-sb3 key-state file: expected format {FORMAT!r}")
     if payload.get("index_base") != 0:
