@@ -10,6 +10,7 @@ import functools
 import inspect
 import itertools
 import json
+import warnings
 from collections.abc import Callable
 from dataclasses import fields, replace
 from pathlib import Path
@@ -21,6 +22,12 @@ from rich.table import Table
 
 from koi_sb3 import config as config_module
 from koi_sb3.config import METHODS, PROTOCOLS, SEMANTIC_SOURCES, TrainConfig, config_for_protocol
+
+# Known third-party warnings that say nothing about a user's run: gymnasium's passive checker on
+# Meta-World's observation bounds (its boxes are loose, by design), and Meta-World's experts on
+# their own gains. Filtered in the command line only; library users keep every warning.
+for _module in ("gymnasium.utils.passive_env_checker", "metaworld.policies.policy"):
+    warnings.filterwarnings("ignore", category=UserWarning, module=_module)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="KOI (key-state guided online imitation) on Meta-World with Stable-Baselines3.")

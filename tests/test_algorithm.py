@@ -442,3 +442,37 @@ def test_vecnormalize_with_reward_normalisation_is_refused(cartpole_demo):
     model = KOIDDPG("MlpPolicy", VecNormalize(env, norm_reward=False), demos=[cartpole_demo], **SMALL)
     model.learn(100)
     assert np.isfinite(model.replay_buffer.rewards[model.replay_buffer.ready]).all()
+
+
+class ReplayObservations(gym.Env):
+    """Emits a fixed sequence of observations, whatever the actions; truncates at its end."""
+
+    def __init__(self, observations):
+        self.observations = np.asarray(observations, dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, self.observations.shape[1:], np.float32)
+        self.action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return self.observations[0], {}
+
+    def step(self, action):
+        self.t += 1
+        return self.observations[self.t], 0.0, False, self.t == len(self.observations) - 1, {}
+
+
+def test_each_transition_gets_the_reward_of_the_state_it_reached(cartpole_demo):
+    # An episode that copies the demo but for one state far off: that step's transition gets the lowest reward.
+    far = 17
+    states = cartpole_demo.observations.copy()
+    states[far + 1] = states[far + 1] + np.array([4.0, -30.0, 0.4, 30.0])  # reached by action `far`
+    env = KOIRewardWrapper(ReplayObservations(states), [cartpole_demo])
+    model = KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], learning_starts=10_000, batch_size=16,
+                    buffer_size=2000, seed=0)
+    model.learn(cartpole_demo.num_steps)
+    buffer = model.replay_buffer
+    rewards = buffer.rewards[: cartpole_demo.num_steps, 0]
+    assert buffer.ready[: cartpole_demo.num_steps, 0].all()
+    assert int(np.argmin(rewards)) == far
+    assert np.allclose(buffer.next_observations[far, 0], states[far + 1])

@@ -216,3 +216,15 @@ def test_ctrl_c_during_fine_tuning_exits_130_with_one_message(demo_file, tmp_pat
     monkeypatch.setattr(TrainingProgress, "advance", advance)
     result = invoke("train", "--steps", "300", "--out", tmp_path / "run", "--demos", demo_file, *TINY)
     assert result.exit_code == 130 and "--resume" in result.output and "error" not in result.output
+
+
+def test_commands_print_no_third_party_warnings(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    code = "from koi_sb3_cli.main import app; app()"
+    result = subprocess.run([sys.executable, "-c", code, "collect", "--out", str(tmp_path)], capture_output=True,
+                            text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
+    assert result.returncode == 0, result.stderr
+    assert "Warning" not in result.stderr and "warn(" not in result.stderr
