@@ -10,6 +10,8 @@ import functools
 import inspect
 import itertools
 import json
+import types
+import typing
 import warnings
 from collections.abc import Callable
 from dataclasses import fields, replace
@@ -97,7 +99,43 @@ def parse_setting(text: str) -> tuple[str, Any]:
         value = json.loads(raw)
     except json.JSONDecodeError:
         value = raw
-    return key, tuple(value) if isinstance(value, list) else value
+    value = tuple(value) if isinstance(value, list) else value
+    expected = typing.get_type_hints(TrainConfig)[key]
+    if not _matches(value, expected):
+        raise ValueError(f"--set {text}: `{key}` takes {_describe(expected)}; got {raw!r}")
+    if expected is float:  # JSON's 1 means 1.0 here
+        return key, float(typing.cast(float, value))
+    return key, value
+
+
+def _matches(value: Any, expected: Any) -> bool:
+    """Whether a parsed --set value fits a TrainConfig field's type (int, float, bool, str, optional, tuple)."""
+    origin, arguments = typing.get_origin(expected), typing.get_args(expected)
+    if origin in (types.UnionType, typing.Union):
+        return any(_matches(value, argument) for argument in arguments)
+    if expected is type(None):
+        return value is None
+    if origin is tuple:
+        return isinstance(value, tuple) and all(_matches(item, arguments[0]) for item in value)
+    if expected is bool:
+        return isinstance(value, bool)
+    if expected is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if expected is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    return isinstance(value, expected)
+
+
+def _describe(expected: Any) -> str:
+    origin, arguments = typing.get_origin(expected), typing.get_args(expected)
+    if origin in (types.UnionType, typing.Union):
+        return " or ".join(_describe(argument) for argument in arguments)
+    if expected is type(None):
+        return "null"
+    if origin is tuple:
+        example = "[1024,1024]" if arguments[0] is int else '["near_object","success"]'
+        return f"a JSON list of {'integers' if arguments[0] is int else 'strings'} such as {example}"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(expected, str(expected))
 
 
 @app.command()
@@ -229,7 +267,9 @@ def train(
     if resume:
         config = load_run_config(run_dir)
     if dry_run:
-        console.print_json(resolved_config_json(config))
+        semantic_source, motion_source = config.key_state_recipe()
+        console.print_json(resolved_config_json(config, out=str(run_dir), resolved_semantic=semantic_source,
+                                                resolved_motion=motion_source))
         return
     from koi_sb3.metaworld_env import check_task
 

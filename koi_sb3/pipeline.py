@@ -308,9 +308,9 @@ def run_metadata() -> dict[str, Any]:
     return {"versions": versions, "git_revision": revision, "python": platform.python_version()}
 
 
-def resolved_config_json(config: TrainConfig) -> str:
-    """The config JSON that `--dry-run` prints and config.json stores."""
-    return dumps(config, **run_metadata())
+def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
+    """The config JSON that config.json stores (and `--dry-run` prints, with ``extra`` entries)."""
+    return dumps(config, **run_metadata(), **extra)
 
 
 def _featurizer(config: TrainConfig, demos: Sequence[Demonstration]) -> Standardizer | None:

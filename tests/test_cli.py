@@ -68,6 +68,26 @@ def test_bad_train_options(tmp_path):
     assert result.exit_code == 2 and "comma-separated integers" in result.output
 
 
+@pytest.mark.parametrize(("setting", "message"), [
+    ("net_arch=1024,1024", "a JSON list of integers such as [1024,1024]"),
+    ("net_arch=1024", "a JSON list of integers"),
+    ("steps=1e3", "an integer"),
+    ("learning_rate=fast", "a number"),
+    ("critic_layer_norm=1", "true or false"),
+    ("task_variation=two", "an integer or null"),
+])
+def test_set_values_are_type_checked_when_parsed(setting, message):
+    result = invoke("train", "--set", setting, "--dry-run")
+    assert result.exit_code == 2 and message in result.output and setting.split("=")[0] in result.output
+
+
+def test_dry_run_shows_what_it_resolved(tmp_path):
+    data = json.loads(invoke("train", "--method", "koi-no-mcm", "--set", "learning_rate=1", "--set",
+                             "task_variation=null", "--out", tmp_path / "r", "--dry-run").output)
+    assert data["out"] == str(tmp_path / "r") and data["resolved_motion"] == "none"
+    assert data["resolved_semantic"] == "info" and data["learning_rate"] == 1.0 and data["task_variation"] is None
+
+
 def test_dry_run_prints_resolved_config():
     result = invoke("train", "--method", "rot", "--steps", "123", "--set", "n_critics=1", "--dry-run")
     assert result.exit_code == 0
