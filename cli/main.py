@@ -212,9 +212,10 @@ def keystates(
 @app.command()
 @friendly_errors
 def train(
-    task: Annotated[str, typer.Option(help=HELP["task"])] = "drawer-open-v3",
-    method: Annotated[str, typer.Option(help=" | ".join(METHODS))] = "koi",
-    steps: Annotated[int, typer.Option(help=HELP["steps"])] = 20_000,
+    task: Annotated[str | None, typer.Option(help=HELP["task"] + " Default: drawer-open-v3.")] = None,
+    method: Annotated[str | None, typer.Option(help=" | ".join(METHODS) + ". Default: koi.")] = None,
+    steps: Annotated[int | None, typer.Option(help=HELP["steps"] + " Default: 20000; with --resume, the run's "
+                                              "new budget.")] = None,
     seed: Annotated[int, typer.Option(help=HELP["seed"])] = 0,
     protocol: Annotated[str, typer.Option(help="paper (random task variation at every reset, action repeat 2, "
                                           "50 evaluation episodes) | fixed-variation (the demo's variation)")]
@@ -254,7 +255,8 @@ def train(
     given = {"bc_steps": bc_steps, "bc_weight_mode": bc_weight_mode, "eval_every": eval_every,
              "eval_episodes": eval_episodes}
     config = config_for_protocol(
-        protocol, task=task, method=method, steps=steps, seed=seed, demos=str(demos) if demos else None,
+        protocol, task=task or "drawer-open-v3", method=method or "koi", steps=20_000 if steps is None else steps,
+        seed=seed, demos=str(demos) if demos else None,
         semantic=semantic, semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags),
         motion=motion, marginal=marginal, vlm_model=model, vlm_base_url=base_url,
         vlm_subgoals=parse_subgoals(subgoals), net_arch=(1024, 1024) if paper_network else (256, 256),
@@ -265,7 +267,15 @@ def train(
         config = replace(config, **overrides)
     run_dir = out or Path("runs") / config.task / config.method / f"seed{config.seed}"
     if resume:
-        config = load_run_config(run_dir)
+        stored = load_run_config(run_dir)
+        for name, given_value in (("task", task), ("method", method)):
+            if given_value is not None and given_value != getattr(stored, name):
+                raise ValueError(f"--resume continues {run_dir}, a {name} {getattr(stored, name)!r} run; "
+                                 f"--{name} {given_value!r} conflicts (use another --out for a new run)")
+        if setting:
+            raise ValueError("--resume takes its settings from the run's config.json; --set cannot change them "
+                             "(only --steps extends the budget)")
+        config = stored if steps is None else replace(stored, steps=steps)
     if dry_run:
         semantic_source, motion_source = config.key_state_recipe()
         console.print_json(resolved_config_json(config, out=str(run_dir), resolved_semantic=semantic_source,
@@ -279,7 +289,7 @@ def train(
                      f"{config.learning_starts}: the run makes no update (lower it with --set learning_starts=N)")
     display = TrainingProgress(console)
     try:
-        result = run_training(config, run_dir, resume=resume, progress=display)
+        result = run_training(config, run_dir, resume=resume, progress=display, steps=steps if resume else None)
     except KeyboardInterrupt:
         display.stop()
         errors.print(f"[yellow]interrupted[/yellow] before fine-tuning began: nothing to resume yet; run the same "

@@ -40,7 +40,7 @@ import os
 import platform
 import subprocess
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -375,13 +375,14 @@ def _make_logger(run_dir: Path, start_step: int) -> Any:
 
 
 def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool = False,
-          progress: Any = None) -> TrainResult:
+          progress: Any = None, steps: int | None = None) -> TrainResult:
     """Run the paper's pipeline into ``run_dir``; see the CLI's `koi-sb3 train` for the files it writes.
 
     Args:
         config: the run's configuration (ignored on resume: the run's config.json is used).
         run_dir: the run directory (created).
         resume: continue the run in ``run_dir`` from its last checkpoint.
+        steps: with ``resume``, a new step budget for the run (extends a finished one).
         progress: an optional object with ``start(total, done)``, ``advance(step)`` and
             ``evaluated(step, result)`` methods (the CLI's rich display).
     """
@@ -397,6 +398,9 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
         if not config_path.is_file():
             raise FileNotFoundError(f"cannot resume: {config_path} does not exist")
         config = config_from_json(json.loads(config_path.read_text()))
+        if steps is not None and steps != config.steps:
+            config = replace(config, steps=steps)
+            atomic_write_text(config_path, resolved_config_json(config) + "\n")
         if state_path.is_file():
             state = json.loads(state_path.read_text())
         else:  # it never reached its first checkpoint: --resume starts it with its own config
@@ -430,7 +434,10 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
         if buffer_path.is_file():
             model.load_replay_buffer(buffer_path)
         elif model.num_timesteps < config.steps:
-            raise FileNotFoundError(f"cannot resume: {buffer_path} is missing")
+            why = (" (a finished run deletes it unless trained with --keep-buffer)"
+                   if (run_dir / "final_model.zip").exists() else "")
+            raise FileNotFoundError(f"cannot continue {run_dir} to {config.steps} steps: its replay buffer "
+                                    f"{buffer_path} is missing{why}")
         model.set_logger(_make_logger(run_dir, model.num_timesteps))
         _drop_evaluations_after(evaluations, model.num_timesteps)
     else:

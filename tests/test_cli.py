@@ -186,6 +186,11 @@ def test_ctrl_c_leaves_a_checkpoint_that_resume_continues(demo_file, tmp_path):
     steps = [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())]
     assert steps == [0, 200, 400, 600]
     assert (run / "logs" / "from_step_350" / "progress.csv").exists()
+    conflict = invoke("train", "--out", run, "--resume", "--task", "door-open-v3")
+    assert conflict.exit_code == 2 and "conflicts" in conflict.output
+    assert invoke("train", "--out", run, "--resume", "--set", "seed=3").exit_code == 2
+    extend = invoke("train", "--out", run, "--resume", "--steps", "800")  # the buffer was deleted at the end
+    assert extend.exit_code == 2 and "--keep-buffer" in extend.output
 
 
 def test_missing_gl_library_names_the_debian_packages(tmp_path):
@@ -201,6 +206,17 @@ def test_missing_gl_library_names_the_debian_packages(tmp_path):
     assert result.returncode == 1
     assert "apt-get install libegl1 libgl1 libegl-mesa0" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_resume_with_steps_extends_a_finished_run(demo_file, tmp_path):
+    run = tmp_path / "run"
+    first = invoke("train", "--steps", "300", "--out", run, "--demos", demo_file, "--keep-buffer", *TINY)
+    assert first.exit_code == 0, first.output
+    extended = invoke("train", "--out", run, "--resume", "--steps", "500")
+    assert extended.exit_code == 0, extended.output
+    steps = [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())]
+    assert steps == [0, 200, 300, 400, 500]
+    assert json.loads((run / "config.json").read_text())["steps"] == 500
 
 
 def test_interrupted_or_failed_starts_can_be_run_again(demo_file, tmp_path, monkeypatch):
