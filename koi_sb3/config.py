@@ -101,7 +101,8 @@ class TrainConfig:
     marginal: str = "public-code"
     """Marginal preset: public-code (variances, uniform floor) or paper (std devs, no floor)."""
     features: str = "standardized"
-    """OT features: standardized (z-scored on the demos) or raw observations."""
+    """OT features: standardized (z-scored on the demos) | raw observations | relative (Meta-World positions
+    relative to the object and goal, z-scored: see koi_sb3.features.RelativeMetaWorldFeatures)."""
     feature_min_std: float = 0.05
     """Floor of the standardiser's per-dimension std (observation units)."""
     reward_target: float = 10.0
@@ -176,8 +177,8 @@ class TrainConfig:
             raise ValueError(f"unknown semantic source {self.semantic!r}; choose one of {', '.join(SEMANTIC_SOURCES)}")
         if self.motion is not None and self.motion not in ("flow", "uniform", "state", "none"):
             raise ValueError(f"unknown motion source {self.motion!r}; choose flow, uniform, state or none")
-        if self.features not in ("standardized", "raw"):
-            raise ValueError(f"unknown features {self.features!r}; choose standardized or raw")
+        if self.features not in ("standardized", "raw", "relative"):
+            raise ValueError(f"unknown features {self.features!r}; choose standardized, raw or relative")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
         if self.net not in ("sb3", "public-code"):

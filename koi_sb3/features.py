@@ -16,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Featurizer", "Standardizer"]
+__all__ = ["Featurizer", "RelativeMetaWorldFeatures", "Standardizer"]
 
 
 class Featurizer(Protocol):
@@ -54,3 +54,45 @@ class Standardizer:
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
         return (np.asarray(observations, dtype=np.float64) - self.mean) / self.std
+
+
+@dataclass(frozen=True)
+class RelativeMetaWorldFeatures:
+    """Meta-World state features that do not move with the task variation, standardised on the demos.
+
+    A Meta-World observation holds absolute positions: hand ``[0:3]``, gripper ``[3]``, the
+    first object ``[4:7]`` and its quaternion ``[7:11]``, the goal ``[36:39]``. Under random
+    task variations one demo's absolute positions are its own variation's; matching them
+    rewards replaying the demo's path, not doing its task. These features are what the task
+    is about: hand minus object, object minus goal, the gripper, the object's orientation,
+    and the hand's and object's displacement since the previous frame (``[18:21]`` and
+    ``[22:25]`` are the previous frame's hand and object).
+
+    Example:
+        >>> demo = np.random.default_rng(0).normal(size=(20, 39))
+        >>> features = RelativeMetaWorldFeatures.fit([demo])
+        >>> features(demo).shape
+        (20, 17)
+        >>> shifted = demo.copy(); shifted[:, [0, 4, 18, 22, 36]] += 0.3  # everything moved along x
+        >>> bool(np.allclose(features(shifted), features(demo)))
+        True
+    """
+
+    standardizer: Standardizer
+
+    @staticmethod
+    def relative(observations: np.ndarray) -> np.ndarray:
+        """``(N, 39) -> (N, 17)``: hand - object, object - goal, gripper, quaternion, both displacements."""
+        obs = np.asarray(observations, dtype=np.float64)
+        if obs.ndim != 2 or obs.shape[1] != 39:
+            raise ValueError(f"relative Meta-World features need (N, 39) observations, got {obs.shape}")
+        hand, gripper, obj, quaternion, goal = obs[:, 0:3], obs[:, 3:4], obs[:, 4:7], obs[:, 7:11], obs[:, 36:39]
+        return np.concatenate([hand - obj, obj - goal, gripper, quaternion, hand - obs[:, 18:21],
+                               obj - obs[:, 22:25]], axis=1)
+
+    @classmethod
+    def fit(cls, observations: Sequence[np.ndarray], min_std: float = 0.05) -> RelativeMetaWorldFeatures:
+        return cls(Standardizer.fit([cls.relative(o) for o in observations], min_std=min_std))
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        return self.standardizer(self.relative(observations))

@@ -53,7 +53,7 @@ from koi_sb3._files import atomic_path, atomic_write_text
 from koi_sb3.algorithm import KOIDDPG
 from koi_sb3.config import TASK_FLAGS, TrainConfig, config_from_json, dumps
 from koi_sb3.demos import Demonstration, load_demos, save_demos
-from koi_sb3.features import Standardizer
+from koi_sb3.features import RelativeMetaWorldFeatures, Standardizer
 from koi_sb3.keystates import (
     InfoFlagSemantic,
     KeyStates,
@@ -313,9 +313,11 @@ def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
     return dumps(config, **run_metadata(), **extra)
 
 
-def _featurizer(config: TrainConfig, demos: Sequence[Demonstration]) -> Standardizer | None:
+def _featurizer(config: TrainConfig, demos: Sequence[Demonstration]) -> Any:
     if config.features == "raw":
         return None
+    if config.features == "relative":
+        return RelativeMetaWorldFeatures.fit([d.observations for d in demos], min_std=config.feature_min_std)
     return Standardizer.fit([d.observations for d in demos], min_std=config.feature_min_std)
 
 
