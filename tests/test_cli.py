@@ -264,3 +264,19 @@ def test_commands_print_no_third_party_warnings(tmp_path):
                             text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
     assert result.returncode == 0, result.stderr
     assert "Warning" not in result.stderr and "warn(" not in result.stderr
+
+
+def test_corrupt_input_files_get_one_line_and_leave_a_restartable_run(demo_file, tmp_path):
+    corrupt = tmp_path / "corrupt.npz"
+    corrupt.write_bytes(demo_file.read_bytes()[:300])  # truncated
+    for command in (["keystates", corrupt], ["train", "--out", tmp_path / "run", "--demos", corrupt, *TINY]):
+        result = invoke(*command)
+        assert result.exit_code == 2, result.output
+        assert str(corrupt) in result.output and "Traceback" not in result.output
+        assert len(result.output.strip().splitlines()) == 1, result.output
+    keys = tmp_path / "keys.json"
+    keys.write_text("[1, 2]")
+    result = invoke("reward", demo_file, demo_file, "--keystates", keys)
+    assert result.exit_code == 2 and "not a koi-sb3 key-state file" in result.output
+    good = invoke("train", "--steps", "200", "--out", tmp_path / "run", "--demos", demo_file, *TINY)
+    assert good.exit_code == 0, good.output  # the failed attempt did not block the folder
