@@ -43,13 +43,8 @@ def run_one(job: dict[str, Any]) -> str:
     run_dir = Path(job["run_dir"])
     if (run_dir / "final_model.zip").exists():
         return f"{run_dir} (done before)"
-    if (run_dir / "checkpoints" / "state.json").exists():
-        train(config, run_dir, resume=True)
-    else:
-        if (run_dir / "config.json").exists():  # started but never checkpointed: start again
-            for path in sorted(run_dir.rglob("*"), reverse=True):
-                path.unlink() if path.is_file() else path.rmdir()
-        train(config, run_dir)
+    # A run that never reached its first checkpoint is started again by `train` itself.
+    train(config, run_dir, resume=(run_dir / "checkpoints" / "state.json").exists())
     return str(run_dir)
 
 

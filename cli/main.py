@@ -369,14 +369,13 @@ def diagnose(
     """What the critic believed against what happened, over a run: a table and a figure (docs/training.md)."""
     import numpy as np
 
-    from koi_sb3.plots import plot_diagnostics
+    from koi_sb3.plots import DIAGNOSTIC_PANELS, plot_diagnostics
 
     if not (run_dir / "logs").is_dir():
         raise FileNotFoundError(f"{run_dir} is not a run directory: it has no logs/ folder")
     out = out or run_dir / "diagnostics.png"
     data = plot_diagnostics(run_dir, out)
-    keys = [k for k in ("diag/q_data", "diag/mc_return", "diag/q_policy", "diag/q_bc", "diag/frac_policy_preferred",
-                        "diag/policy_shift", "diag/demo_mse", "train/lambda", "rollout/success_rate") if k in data]
+    keys = [key for panel in DIAGNOSTIC_PANELS.values() for key in panel if key in data]
     table = Table("env step", *(key.split("/")[1] for key in keys))
     steps = data["diag/q_data"][0] if "diag/q_data" in data else np.array([])
     for step in steps:

@@ -503,7 +503,7 @@ class KOIDDPG(DDPG):
           (a lower bound on it): ``overestimation`` is that gap.
         * ``q_policy``, ``q_bc``: Q at the policy's and the frozen BC policy's actions;
           ``frac_policy_preferred``: the fraction of those states where Q(s, pi) > Q(s, pi_bc)
-          (the Q-filter's ``lam`` is one minus it).
+          (about one minus the Q-filter's ``lam``, which compares at a noisy sampled action).
         * ``policy_shift``: mean ``||pi(s) - pi_bc(s)||`` on those states: how far the actor has
           moved from BC where it actually goes (the BC term only holds it on the demo's states).
         * ``demo_mse``: the actor's squared error on the demo actions; ``reward_scale``: the

@@ -38,8 +38,9 @@ import functools
 import json
 import os
 import platform
+import shutil
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from importlib import metadata
 from pathlib import Path
@@ -219,27 +220,26 @@ class _AtMultiplesOf(BaseCallback):
 
 
 class PeriodicEvaluation(_AtMultiplesOf):
-    """Evaluates every ``every`` env steps; appends to evaluations.csv and logs ``eval/success_rate``."""
+    """Evaluates every ``every`` env steps in a fresh env from ``make_env``; appends to evaluations.csv."""
 
-    def __init__(self, env: Any, every: int, episodes: int, csv_path: Path, on_result: Any = None) -> None:
+    def __init__(self, make_env: Callable[[], Any], every: int, episodes: int, csv_path: Path,
+                 on_result: Any = None) -> None:
         super().__init__(every)
-        self.env, self.episodes, self.csv_path, self.on_result = env, episodes, csv_path, on_result
+        self.make_env, self.episodes, self.csv_path, self.on_result = make_env, episodes, csv_path, on_result
 
     def fire(self) -> None:
-        record_evaluation(self.model, self.env, self.episodes, self.num_timesteps, self.csv_path, self.on_result)
+        record_evaluation(self.model, self.make_env, self.episodes, self.num_timesteps, self.csv_path,
+                          self.on_result)
 
 
-def record_evaluation(model: Any, env: Any, episodes: int, step: int, csv_path: Path,
+def record_evaluation(model: Any, make_env: Callable[[], Any], episodes: int, step: int, csv_path: Path,
                       on_result: Any = None) -> EvaluationResult:
-    """Evaluate and append a row to ``csv_path``; ``env`` is an env, or a function that makes a fresh one."""
-    if callable(env):
-        fresh = env()
-        try:
-            result = evaluate_success(model, fresh, episodes)
-        finally:
-            fresh.close()
-    else:
+    """Evaluate in a fresh env from ``make_env`` (so every evaluation sees the same variations); append to the CSV."""
+    env = make_env()
+    try:
         result = evaluate_success(model, env, episodes)
+    finally:
+        env.close()
     new_file = not csv_path.exists()
     with open(csv_path, "a", newline="") as file:
         writer = csv.writer(file)
@@ -484,11 +484,7 @@ def _clear_unstarted_run(run_dir: Path) -> None:
     """Remove what an attempt that stopped before its first checkpoint left (its demos stay: they are whole)."""
     for name in ("config.json", "keystates.json", "evaluations.csv", "learning_curve.png", "diagnostics.png"):
         (run_dir / name).unlink(missing_ok=True)
-    logs = run_dir / "logs"
-    if logs.is_dir():
-        for path in sorted(logs.rglob("*"), reverse=True):
-            path.unlink() if path.is_file() else path.rmdir()
-        logs.rmdir()
+    shutil.rmtree(run_dir / "logs", ignore_errors=True)
 
 
 class _ProgressCallback(BaseCallback):
