@@ -20,6 +20,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from koi_sb3 import config as config_module
@@ -64,10 +65,10 @@ def friendly_errors(command: F) -> F:
         except typer.Exit:
             raise  # a command's own exit status (typer.Exit is a RuntimeError)
         except (ValueError, KeyError, FileNotFoundError, FileExistsError) as error:
-            errors.print(f"[red]error:[/red] {error}")
+            errors.print(f"[red]error:[/red] {escape(str(error))}")
             raise typer.Exit(2) from error
         except (RuntimeError, OSError) as error:  # includes VLMError
-            errors.print(f"[red]error:[/red] {error}")
+            errors.print(f"[red]error:[/red] {escape(str(error))}")
             raise typer.Exit(1) from error
     return wrapper  # type: ignore[return-value]
 
@@ -164,7 +165,7 @@ def collect(
     demos = collect_demos(task, episodes, path, task_seed=task_seed, max_steps=max_steps,
                           success_margin=success_margin, action_repeat=action_repeat)
     console.print(f"wrote {len(demos)} demo(s) of {task} ({', '.join(str(d.num_steps) for d in demos)} steps) "
-                  f"to [bold]{path}[/bold]")
+                  f"to [bold]{escape(str(path))}[/bold]")
 
 
 @app.command()
@@ -205,7 +206,7 @@ def keystates(
         plot_key_states(d, key, f"{stem}.keystates{suffix}.png", f"{stem}.marginal{suffix}.png")
         table.add_row(str(k), str(d.num_states), str(list(key.semantic)), str(list(key.motion)))
     console.print(table)
-    console.print(f"saved [bold]{json_path}[/bold], contact sheet {stem}.keystates.png, "
+    console.print(f"saved [bold]{escape(str(json_path))}[/bold], contact sheet {stem}.keystates.png, "
                   f"marginal {stem}.marginal.png")
 
 
@@ -293,17 +294,18 @@ def train(
     except KeyboardInterrupt:
         display.stop()
         errors.print(f"[yellow]interrupted[/yellow] before fine-tuning began: nothing to resume yet; run the same "
-                     f"command again to start {run_dir} afresh")
+                     f"command again to start {escape(str(run_dir))} afresh")
         raise typer.Exit(130) from None
     finally:
         display.stop()
     if result.interrupted:
-        console.print(f"[yellow]interrupted[/yellow]: checkpoint saved in {run_dir / 'checkpoints'}; continue with\n"
-                      f"  koi-sb3 train --out {run_dir} --resume")
+        checkpoints = escape(str(run_dir / "checkpoints"))
+        console.print(f"[yellow]interrupted[/yellow]: checkpoint saved in {checkpoints}; continue with\n"
+                      f"  koi-sb3 train --out {escape(str(run_dir))} --resume")
         raise typer.Exit(130)
     final = result.final_evaluation
     console.print(f"final success rate: [bold]{final.success_rate:.0%}[/bold]" if final else "no evaluation")
-    console.print(f"results in [bold]{run_dir}[/bold]: config.json, evaluations.csv, logs/, "
+    console.print(f"results in [bold]{escape(str(run_dir))}[/bold]: config.json, evaluations.csv, logs/, "
                   f"final_model.zip, learning_curve.png")
 
 
@@ -338,7 +340,7 @@ def evaluate(
     if save_rollout is not None:
         episode, _, _ = record_rollout(agent, env)
         save_demos(save_rollout, [episode])
-        console.print(f"saved a rollout to {save_rollout}")
+        console.print(f"saved a rollout to {escape(str(save_rollout))}")
 
 
 @app.command()
@@ -357,7 +359,7 @@ def plot(
         last = [r for r in rows if (r["task"], r["method"]) == key][-1]
         table.add_row(key[0], key[1], str(last["seeds"]), str(last["step"]), f"{last['mean']:.2f} +- {last['std']:.2f}")
     console.print(table)
-    console.print(f"wrote [bold]{out}[/bold] and {out.with_suffix('.csv')}")
+    console.print(f"wrote [bold]{escape(str(out))}[/bold] and {escape(str(out.with_suffix('.csv')))}")
 
 
 @app.command()
@@ -386,7 +388,7 @@ def diagnose(
             cells.append("" if index < 0 else f"{values[index]:.3f}")
         table.add_row(str(int(step)), *cells)
     console.print(table)
-    console.print(f"wrote [bold]{out}[/bold]")
+    console.print(f"wrote [bold]{escape(str(out))}[/bold]")
 
 
 @app.command()
@@ -417,7 +419,7 @@ def reward(
     for name, result in results.items():
         table.add_row(name, f"{result.rewards.sum():.4f}", f"{result.total_cost:.4f}")
     console.print(table)
-    console.print(f"wrote [bold]{out}[/bold]")
+    console.print(f"wrote [bold]{escape(str(out))}[/bold]")
 
 
 if __name__ == "__main__":

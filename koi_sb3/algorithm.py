@@ -11,6 +11,8 @@ What changes from :class:`stable_baselines3.DDPG`, and why:
 * ``_sample_action``: no uniform-random warm-up by default (the BC policy acts
   from the first step, as in the public code); ``learning_starts`` only delays updates.
 * :meth:`KOIDDPG.pretrain_bc` fits the actor to the demos before ``learn``.
+* ``bc_proposals`` (IBRL, not in the paper): the frozen BC policy proposes an action
+  beside the actor's when acting, evaluating and bootstrapping, and the critic picks.
 
 Example:
     >>> import gymnasium as gym, numpy as np
@@ -126,6 +128,11 @@ class KOIDDPG(DDPG):
             ``pi_bc(s)`` on the replay batch's states, so that ``lam`` holds the actor near BC
             where it actually goes, not only on the demo's states (not in the public code; under
             random task variations most visited states are far from the demo's).
+        bc_proposals: act, evaluate (``predict``) and bootstrap with whichever of ``pi(s)`` and
+            the frozen BC policy's ``pi_bc(s)`` the critic rates higher (IBRL, Hu et al. 2023;
+            not in the public code). The BC policy stays available where the critic does not
+            (yet) rate the actor above it, so an actor that drifts from BC on states the
+            critic cannot rank does not take the episode with it.
         success_bonus: added to each step's reward in a successful episode.
         reward_info_key: the info key with the episode's rewards (see the buffer); None
             lets the learner write rewards itself.
@@ -159,6 +166,7 @@ class KOIDDPG(DDPG):
         diagnostics_every: int = 5000,
         demo_batch_fraction: float = 0.0,
         bc_on_replay: bool = False,
+        bc_proposals: bool = False,
         success_bonus: float = 0.0,
         reward_info_key: str | None = "koi",
         learning_rate: float | Schedule = 1e-4,
@@ -223,6 +231,7 @@ class KOIDDPG(DDPG):
         self._next_diagnostics = diagnostics_every
         self.demo_batch_fraction = demo_batch_fraction
         self.bc_on_replay = bc_on_replay
+        self.bc_proposals = bc_proposals
         self._demo_transitions: ReplayBufferSamples | None = None
         self._demo_transitions_scale: float | None = None
         self._pending_demos = list(demos)
@@ -432,6 +441,50 @@ class KOIDDPG(DDPG):
             actions = actions + noise.clamp(-self.target_noise_clip, self.target_noise_clip)
         return actions.clamp(-1.0, 1.0)
 
+    def next_values(self, next_observations: th.Tensor) -> th.Tensor:
+        """The bootstrap value ``V(s')``, ``(B, 1)``: the target critic's min over heads at the target's action.
+
+        With ``bc_proposals``, the larger of that and the same at the BC policy's action ``pi_bc(s')``
+        (IBRL's target: the policy that acts is the better of the two, so the value is theirs).
+        """
+        q_policy = th.cat(self.critic_target(next_observations, self.target_actions(next_observations)), dim=1)
+        values = q_policy.min(dim=1, keepdim=True).values
+        if self.bc_proposals:
+            q_bc = th.cat(self.critic_target(next_observations, self.bc_actor(next_observations)), dim=1)
+            values = th.maximum(values, q_bc.min(dim=1, keepdim=True).values)
+        return values
+
+    def select_actions(self, observations: th.Tensor) -> th.Tensor:
+        """The actions ``predict`` takes, ``(B, act_dim)`` in [-1, 1]: ``pi(s)``, or with ``bc_proposals`` whichever
+        of ``pi(s)`` and ``pi_bc(s)`` has the larger Q (min over heads), per state.
+
+        Example:
+            >>> model.select_actions(th.zeros((5, 39))).shape  # doctest: +SKIP
+            torch.Size([5, 4])
+        """
+        actions = self.actor(observations)
+        if not self.bc_proposals:
+            return actions
+        bc_actions = self.bc_actor(observations)
+        use_bc = self._q(observations, bc_actions) > self._q(observations, actions)
+        return th.where(use_bc, bc_actions, actions)
+
+    def predict(self, observation: np.ndarray | dict[str, np.ndarray], state: tuple[np.ndarray, ...] | None = None,
+                episode_start: np.ndarray | None = None,
+                deterministic: bool = False) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``; with ``bc_proposals`` the action is :meth:`select_actions`' (exploration noise, when
+        learning, is added to it)."""
+        if not self.bc_proposals:
+            return super().predict(observation, state, episode_start, deterministic)
+        policy: Any = self.policy
+        # SB3's policy.predict does the observation and action plumbing around `_predict`; an
+        # instance attribute shadows the method for this one call.
+        policy._predict = lambda observations, deterministic=False: self.select_actions(observations)
+        try:
+            return policy.predict(observation, state, episode_start, deterministic)
+        finally:
+            del policy._predict
+
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
         if self.replay_buffer.num_ready == 0:
@@ -451,9 +504,7 @@ class KOIDDPG(DDPG):
                 bc_actions = None if bc_actions is None else th.cat([bc_actions, self._demo_bc_actions(demo_data)])
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
             with th.no_grad():
-                next_actions = self.target_actions(replay_data.next_observations)
-                next_q_values = th.cat(self.critic_target(replay_data.next_observations, next_actions), dim=1)
-                next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
+                next_q_values = self.next_values(replay_data.next_observations)
                 target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
             current_q_values = self.critic(replay_data.observations, replay_data.actions)
             critic_loss = th.stack([F.mse_loss(q, target_q_values) for q in current_q_values]).sum()

@@ -153,6 +153,9 @@ class TrainConfig:
     """Share of each update's batch taken from the demo's own transitions (RLPD; the public code: 0)."""
     bc_on_replay: bool = False
     """Also pull the actor toward the frozen BC policy on replay states, weighted by lam (not in the public code)."""
+    bc_proposals: bool = False
+    """Act, evaluate and bootstrap with whichever of pi(s) and the frozen BC policy's action the critic rates
+    higher (IBRL; not in the public code)."""
     gradient_steps: int = 1
     """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0

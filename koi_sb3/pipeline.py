@@ -357,7 +357,7 @@ def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration]) -
         buffer_size=config.buffer_size, learning_starts=config.learning_starts, batch_size=config.batch_size,
         tau=config.tau, gamma=config.gamma, train_freq=config.train_freq, n_steps=config.n_steps,
         gradient_steps=config.gradient_steps, demo_batch_fraction=config.demo_batch_fraction,
-        bc_on_replay=config.bc_on_replay,
+        bc_on_replay=config.bc_on_replay, bc_proposals=config.bc_proposals,
         policy_kwargs=policy_kwargs_for(config.net, config.net_arch, config.n_critics,
                                         critic_layer_norm=config.critic_layer_norm), seed=config.seed,
     )

@@ -476,3 +476,55 @@ def test_each_transition_gets_the_reward_of_the_state_it_reached(cartpole_demo):
     assert buffer.ready[: cartpole_demo.num_steps, 0].all()
     assert int(np.argmin(rewards)) == far
     assert np.allclose(buffer.next_observations[far, 0], states[far + 1])
+
+
+def linear_opposite_policies(model):
+    """pi(s) = tanh(s0), pi_bc(s) = tanh(-s0) and Q(s, a) = a, for the critic and its target."""
+    with th.no_grad():
+        for actor, sign in ((model.actor, 1.0), (model.actor_target, 1.0), (model.bc_actor, -1.0)):
+            linear = actor.mu[0]
+            linear.weight.zero_()
+            linear.weight[0, 0] = sign
+            linear.bias.zero_()
+        for critic in (model.critic, model.critic_target):
+            q_linear = critic.q_networks[0][0]
+            q_linear.weight.zero_()
+            q_linear.weight[0, 4] = 1.0
+            q_linear.bias.zero_()
+
+
+def test_bc_proposals_act_and_bootstrap_with_the_action_the_critic_prefers(cartpole_demo):
+    shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
+    plain = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **shapes, **SMALL)
+    ibrl = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True,
+                   **shapes, **SMALL)
+    observations = th.zeros((5, 4))
+    s0 = th.tensor([-1.0, -2.0, 3.0, 0.5, -0.1])
+    observations[:, 0] = s0
+    for model in (plain, ibrl):
+        linear_opposite_policies(model)
+    with th.no_grad():
+        # pi_bc wins exactly where s0 < 0, and then the action is tanh(-s0) = tanh(|s0|).
+        assert th.allclose(ibrl.select_actions(observations)[:, 0], th.tanh(s0.abs()))
+        assert th.allclose(plain.select_actions(observations)[:, 0], th.tanh(s0))
+        assert th.allclose(ibrl.next_values(observations)[:, 0], th.tanh(s0.abs()))
+        assert th.allclose(plain.next_values(observations)[:, 0], th.tanh(s0))
+    actions, _ = ibrl.predict(observations.numpy(), deterministic=True)
+    expected = ibrl.policy.unscale_action(np.tanh(np.abs(s0.numpy()))[:, None])
+    np.testing.assert_allclose(actions, expected, rtol=1e-5)
+    single, _ = ibrl.predict(observations[1].numpy(), deterministic=True)  # one unbatched observation
+    assert single.shape == ibrl.action_space.shape
+    assert "_predict" not in vars(ibrl.policy)  # the override lasts one call
+
+
+def test_bc_proposals_learn_save_and_load(cartpole_demo, tmp_path):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True, **SMALL)
+    model.pretrain_bc(steps=20)
+    model.learn(150)
+    assert model.num_timesteps == 150 and model._n_updates > 0
+    model.save(tmp_path / "model.zip")
+    loaded = KOIDDPG.load(tmp_path / "model.zip", env=wrapped_cartpole(cartpole_demo))
+    assert loaded.bc_proposals
+    observations = th.as_tensor(np.random.default_rng(0).normal(size=(16, 4)), dtype=th.float32)
+    with th.no_grad():
+        assert th.allclose(loaded.select_actions(observations), model.select_actions(observations))

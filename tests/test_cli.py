@@ -150,8 +150,8 @@ def test_train_evaluate_reward_plot(demo_file, tmp_path):
     assert result.exit_code == 0 and "KOI" in result.output and (tmp_path / "ot.png").exists()
     result = invoke("plot", run, "--out", tmp_path / "curves.png")
     assert result.exit_code == 0 and (tmp_path / "curves.csv").exists()
-    result = invoke("diagnose", run, "--out", tmp_path / "diag.png")
-    assert result.exit_code == 0 and "diag.png" in result.output and (tmp_path / "diag.png").exists()
+    result = invoke("diagnose", run, "--out", tmp_path / "diag[koi].png")  # brackets are not rich markup
+    assert result.exit_code == 0 and "diag[koi].png" in result.output and (tmp_path / "diag[koi].png").exists()
     result = invoke("diagnose", tmp_path)
     assert result.exit_code == 2 and "is not a run directory" in result.output
 
