@@ -10,8 +10,7 @@ import functools
 import inspect
 import itertools
 import json
-import types
-import typing
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import fields, replace
@@ -24,7 +23,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from koi_sb3 import config as config_module
-from koi_sb3.config import METHODS, PROTOCOLS, SEMANTIC_SOURCES, TrainConfig, config_for_protocol
+from koi_sb3.config import METHODS, PROTOCOLS, SEMANTIC_SOURCES, TrainConfig, checked_field_value, config_for_protocol
 
 # Known third-party warnings that say nothing about a user's run: gymnasium's passive checker on
 # Meta-World's observation bounds (its boxes are loose, by design), and Meta-World's experts on
@@ -93,50 +92,17 @@ def parse_subgoals(text: str | None) -> tuple[str, ...]:
 def parse_setting(text: str) -> tuple[str, Any]:
     """``KEY=VALUE`` for any TrainConfig field; VALUE is JSON when it parses, else a string."""
     key, sep, raw = text.partition("=")
-    known = {f.name for f in fields(TrainConfig)}
-    if not sep or key not in known:
+    if not sep:
+        known = {f.name for f in fields(TrainConfig)}
         raise ValueError(f"--set takes KEY=VALUE with KEY one of: {', '.join(sorted(known))}; got {text!r}")
     try:
         value = json.loads(raw)
     except json.JSONDecodeError:
         value = raw
-    value = tuple(value) if isinstance(value, list) else value
-    expected = typing.get_type_hints(TrainConfig)[key]
-    if not _matches(value, expected):
-        raise ValueError(f"--set {text}: `{key}` takes {_describe(expected)}; got {raw!r}")
-    if expected is float:  # JSON's 1 means 1.0 here
-        return key, float(typing.cast(float, value))
-    return key, value
-
-
-def _matches(value: Any, expected: Any) -> bool:
-    """Whether a parsed --set value fits a TrainConfig field's type (int, float, bool, str, optional, tuple)."""
-    origin, arguments = typing.get_origin(expected), typing.get_args(expected)
-    if origin in (types.UnionType, typing.Union):
-        return any(_matches(value, argument) for argument in arguments)
-    if expected is type(None):
-        return value is None
-    if origin is tuple:
-        return isinstance(value, tuple) and all(_matches(item, arguments[0]) for item in value)
-    if expected is bool:
-        return isinstance(value, bool)
-    if expected is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if expected is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    return isinstance(value, expected)
-
-
-def _describe(expected: Any) -> str:
-    origin, arguments = typing.get_origin(expected), typing.get_args(expected)
-    if origin in (types.UnionType, typing.Union):
-        return " or ".join(_describe(argument) for argument in arguments)
-    if expected is type(None):
-        return "null"
-    if origin is tuple:
-        example = "[1024,1024]" if arguments[0] is int else '["near_object","success"]'
-        return f"a JSON list of {'integers' if arguments[0] is int else 'strings'} such as {example}"
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(expected, str(expected))
+    try:
+        return key, checked_field_value(key, value)
+    except ValueError as error:
+        raise ValueError(f"--set {text}: {error}") from None
 
 
 @app.command()
@@ -420,6 +386,84 @@ def reward(
         table.add_row(name, f"{result.rewards.sum():.4f}", f"{result.total_cost:.4f}")
     console.print(table)
     console.print(f"wrote [bold]{escape(str(out))}[/bold]")
+
+
+
+@app.command()
+@friendly_errors
+def sweep(
+    spec_file: Annotated[Path, typer.Argument(metavar="SPEC", help="A TOML sweep spec (see docs/cli.md).")],
+    dry_run: Annotated[bool, typer.Option(help="List the runs and their status; start nothing.")] = False,
+    summary: Annotated[bool, typer.Option(help="Only summarise the runs so far (tables, curves); start nothing.")]
+    = False,
+    backend: Annotated[str, typer.Option(help="local (a process pool on this machine) or ray.")] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (auto: the cluster this machine "
+                                                "belongs to); a local Ray when omitted.")] = None,
+    workers: Annotated[int | None, typer.Option(help="Local processes, one thread each (default: the spec's "
+                                                "workers).")] = None,
+    gpus_per_run: Annotated[float, typer.Option(help="GPUs each Ray task asks for (fractions share one).")] = 0.0,
+) -> None:
+    """Run every combination of a spec's [grid] (each a `koi-sb3 train` run directory), then summarise."""
+    from koi_sb3.sweep import BACKENDS, load_spec, run_status, run_sweep, summarise_sweep
+
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown --backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    spec = load_spec(spec_file)
+    runs = spec.runs()
+    statuses = [run_status(run.run_dir) for run in runs]
+    if dry_run:
+        table = Table("setting", "run directory", "status")
+        for run, status in zip(runs, statuses, strict=True):
+            table.add_row(escape(f"{run.config.task} {run.label}"), escape(str(run.run_dir)), status)
+        console.print(table)
+        counts = {status: statuses.count(status) for status in ("new", "partial", "failed", "done")}
+        console.print(f"{len(runs)} runs: " + ", ".join(f"{n} {status}" for status, n in counts.items())
+                      + f"; a sweep would start {len(runs) - counts['done']}")
+        return
+    if not summary:
+        todo = len(runs) - statuses.count("done")
+        console.print(f"{len(runs)} runs, {todo} to run on {backend}")
+        start = time.time()
+
+        def report(outcome: Any) -> None:
+            if outcome.status == "skipped":
+                return
+            detail = (f"failed: {outcome.error}" if outcome.status == "failed" else
+                      f"done, final success {outcome.final_success:.0%}" if outcome.final_success is not None
+                      else "done")
+            console.print(f"[{time.time() - start:6.0f} s] {escape(outcome.run_dir)}: {escape(detail)}")
+
+        run_sweep(runs, backend=backend, workers=workers or spec.workers, address=address,  # type: ignore[arg-type]
+                  gpus_per_run=gpus_per_run, on_finish=report)
+    records, failed = summarise_sweep(spec)
+    print_summary(records)
+    for run, error in failed:
+        errors.print(f"[red]failed:[/red] {escape(str(run.run_dir))}: {escape(error)} (see error.txt there)")
+    if records:
+        console.print(f"wrote [bold]{escape(str(spec.root / 'summary.json'))}[/bold] and learning_curves.png there")
+    if failed:
+        raise typer.Exit(1)
+
+
+def print_summary(records: list[dict[str, Any]]) -> None:
+    """The sweep's table: success at fixed steps and over all evaluations (mean +- std over seeds), and BC."""
+    from koi_sb3.summary import format_steps
+
+    if not records:
+        console.print("no evaluations yet")
+        return
+    steps = list(records[0]["success_at"])
+    table = Table("task", "setting", "seeds", *(f"@ {s}" for s in steps), "all evals", "to 50%", "to 80%",
+                  "BC", "largest fall below BC")
+    for record in records:
+        cells = [f"{record['success_at'][s]['mean']:.2f} ± {record['success_at'][s]['std']:.2f}" for s in steps]
+        bc = [f"{b:.2f}" for b in record["bc_success"] if b is not None]
+        drops = [f"{d:+.2f}" for d in record["worst_drop_below_bc"] if d is not None]
+        table.add_row(record["task"], escape(record["method"]), str(record["seeds"]), *cells,
+                      f"{record['mean_success']['mean']:.2f} ± {record['mean_success']['std']:.2f}",
+                      format_steps(record["steps_to_50"]), format_steps(record["steps_to_80"]),
+                      ", ".join(bc), ", ".join(drops))
+    console.print(table)
 
 
 if __name__ == "__main__":

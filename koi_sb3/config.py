@@ -11,11 +11,13 @@ Example:
 from __future__ import annotations
 
 import json
+import types
+import typing
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TASK_FLAGS", "TrainConfig", "config_for_protocol",
-           "config_from_json"]
+__all__ = ["METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TASK_FLAGS", "TrainConfig", "checked_field_value",
+           "config_for_protocol", "config_from_json"]
 
 SEMANTIC_SOURCES: tuple[str, ...] = ("info", "manual", "uniform", "uvd", "vlm")
 
@@ -238,6 +240,59 @@ def config_from_json(data: dict[str, Any]) -> TrainConfig:
         values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation",
                   **values}
     return TrainConfig(**values)
+
+
+def checked_field_value(key: str, value: Any) -> Any:
+    """``value`` (as parsed from JSON or TOML) for TrainConfig field ``key``, or a ValueError naming both.
+
+    Lists become tuples and integers given for a float field become floats.
+
+    Example:
+        >>> checked_field_value("net_arch", [64, 64])
+        (64, 64)
+        >>> checked_field_value("steps", "many")
+        Traceback (most recent call last):
+        ...
+        ValueError: `steps` takes an integer; got 'many'
+    """
+    hints = typing.get_type_hints(TrainConfig)
+    if key not in hints:
+        raise ValueError(f"unknown config field `{key}`; the fields are: {', '.join(sorted(hints))}")
+    value = tuple(value) if isinstance(value, list) else value
+    expected = hints[key]
+    if not _matches(value, expected):
+        raise ValueError(f"`{key}` takes {_describe(expected)}; got {value!r}")
+    return float(value) if expected is float else value
+
+
+def _matches(value: Any, expected: Any) -> bool:
+    """Whether a parsed value fits a TrainConfig field's type (int, float, bool, str, optional, tuple)."""
+    origin, arguments = typing.get_origin(expected), typing.get_args(expected)
+    if origin in (types.UnionType, typing.Union):
+        return any(_matches(value, argument) for argument in arguments)
+    if expected is type(None):
+        return value is None
+    if origin is tuple:
+        return isinstance(value, tuple) and all(_matches(item, arguments[0]) for item in value)
+    if expected is bool:
+        return isinstance(value, bool)
+    if expected is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if expected is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    return isinstance(value, expected)
+
+
+def _describe(expected: Any) -> str:
+    origin, arguments = typing.get_origin(expected), typing.get_args(expected)
+    if origin in (types.UnionType, typing.Union):
+        return " or ".join(_describe(argument) for argument in arguments)
+    if expected is type(None):
+        return "null"
+    if origin is tuple:
+        example = "[1024,1024]" if arguments[0] is int else '["near_object","success"]'
+        return f"a JSON list of {'integers' if arguments[0] is int else 'strings'} such as {example}"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(expected, str(expected))
 
 
 def dumps(config: TrainConfig, **extra: Any) -> str:

@@ -63,7 +63,7 @@ def test_bad_train_options(tmp_path):
     result = invoke("train", "--method", "gail", "--out", tmp_path / "r", "--dry-run")
     assert result.exit_code == 2 and "unknown method 'gail'" in result.output
     result = invoke("train", "--set", "colour=red", "--dry-run")
-    assert result.exit_code == 2 and "KEY one of" in result.output
+    assert result.exit_code == 2 and "unknown config field `colour`" in result.output
     result = invoke("train", "--indices", "a,b", "--dry-run")
     assert result.exit_code == 2 and "comma-separated integers" in result.output
 

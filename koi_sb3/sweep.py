@@ -1,0 +1,332 @@
+"""Sweeps: the cross product of config lists from a TOML spec, each run a `koi-sb3 train` run directory.
+
+A spec names the lists to cross (``[grid]``), the settings every run shares (``[fixed]``), the
+protocol preset and the output root. Every key under ``[grid]`` and ``[fixed]`` is a
+:class:`koi_sb3.config.TrainConfig` field, type-checked as ``--set`` values are::
+
+    root = "runs/sweeps/drawer"      # relative to the working directory
+    protocol = "paper"               # the preset the other fields go on top of
+    workers = 2                      # local processes (one thread each); Ray ignores it
+
+    [grid]
+    task = ["drawer-open-v3", "bin-picking-v3"]
+    method = ["koi", "rot"]
+    seed = [0, 1, 2]
+
+    [fixed]
+    steps = 100000
+    eval_every = 10000
+
+A run lives in ``ROOT/TASK/METHOD-SETTING/seedS``, where SETTING is a stable hash of the
+resolved config without its seed: the seeds of one setting sit side by side, and a changed
+setting (any field, the budget too) gets a new directory instead of reusing an old one.
+Finished runs are skipped, interrupted ones resume from their checkpoint, and a failing run
+leaves its traceback in ``error.txt`` without stopping the others.
+
+Runs execute on a local process pool (``backend="local"``) or as one Ray task each
+(``backend="ray"``, with ``pip install 'koi-sb3[ray]'``): Ray's scheduler places them by their
+CPU and GPU requests; on a cluster the output root must be a path every node shares.
+
+Example:
+    >>> spec = SweepSpec.from_dict({"grid": {"seed": [0, 1]}, "fixed": {"steps": 100}}, name="demo")
+    >>> [(run.config.seed, run.run_dir.name) for run in spec.runs()]
+    [(0, 'seed0'), (1, 'seed1')]
+    >>> spec.runs()[0].run_dir.parent == spec.runs()[1].run_dir.parent
+    True
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import time
+import tomllib
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Literal
+
+from koi_sb3._files import atomic_write_text
+from koi_sb3.config import PROTOCOLS, TrainConfig, checked_field_value, config_for_protocol, config_from_json
+
+__all__ = ["BACKENDS", "RunOutcome", "SweepRun", "SweepSpec", "execute_run", "load_spec", "run_status",
+           "run_sweep", "setting_id", "summarise_sweep"]
+
+Backend = Literal["local", "ray"]
+BACKENDS: tuple[str, ...] = ("local", "ray")
+SPEC_KEYS: tuple[str, ...] = ("root", "protocol", "workers", "grid", "fixed")
+RunStatus = Literal["new", "partial", "done", "failed"]
+# Operational fields: they change how a run executes, not what it computes, so not its directory.
+_NOT_IN_SETTING = ("seed", "torch_threads", "keep_replay_buffer", "checkpoint_every")
+# One thread per run for every numerical library: with one run per core, more threads only fight.
+THREAD_VARIABLES = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def setting_id(config: TrainConfig) -> str:
+    """8 hex digits of a hash of the resolved config without the seed (and how it executes).
+
+    Example:
+        >>> setting_id(TrainConfig(seed=0)) == setting_id(TrainConfig(seed=5)) != setting_id(TrainConfig(steps=7))
+        True
+    """
+    data = {key: value for key, value in config.to_json().items() if key not in _NOT_IN_SETTING}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:8]
+
+
+@dataclass(frozen=True)
+class SweepRun:
+    """One run of a sweep: its resolved config, its directory and the label its summary row gets."""
+
+    config: TrainConfig
+    run_dir: Path
+    label: str
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A parsed sweep spec (see the module docstring); build one with :func:`load_spec` or :meth:`from_dict`."""
+
+    root: Path
+    protocol: str = "paper"
+    grid: dict[str, tuple[Any, ...]] = field(default_factory=dict)
+    fixed: dict[str, Any] = field(default_factory=dict)
+    workers: int = 2
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], name: str = "sweep", source: str = "the spec") -> SweepSpec:
+        """Check and parse a spec's table; ``name`` gives the default root ``runs/sweeps/NAME``."""
+        unknown = sorted(set(data) - set(SPEC_KEYS))
+        if unknown:
+            raise ValueError(f"{source}: unknown key(s) {', '.join(unknown)}; a spec has {', '.join(SPEC_KEYS)}")
+        protocol = data.get("protocol", "paper")
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"{source}: unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+        workers = data.get("workers", 2)
+        if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+            raise ValueError(f"{source}: `workers` takes an integer >= 1; got {workers!r}")
+        grid_table, fixed_table = data.get("grid", {}), data.get("fixed", {})
+        for table, value in (("grid", grid_table), ("fixed", fixed_table)):
+            if not isinstance(value, dict):
+                raise ValueError(f"{source}: [{table}] must be a table of config fields; got {value!r}")
+        grid: dict[str, tuple[Any, ...]] = {}
+        for key, values in grid_table.items():
+            if not isinstance(values, list) or not values:
+                raise ValueError(f"{source}: [grid] {key} takes a non-empty list of values; got {values!r}")
+            try:
+                grid[key] = tuple(checked_field_value(key, value) for value in values)
+            except ValueError as error:
+                raise ValueError(f"{source}: [grid] {error}") from None
+        fixed: dict[str, Any] = {}
+        for key, value in fixed_table.items():
+            if key in grid:
+                raise ValueError(f"{source}: `{key}` is in both [grid] and [fixed]; keep it in one")
+            try:
+                fixed[key] = checked_field_value(key, value)
+            except ValueError as error:
+                raise ValueError(f"{source}: [fixed] {error}") from None
+        if "protocol" in grid or "protocol" in fixed:
+            raise ValueError(f"{source}: set the protocol with the top-level `protocol` key, not in [grid] or [fixed]")
+        spec = cls(root=Path(data.get("root", Path("runs") / "sweeps" / name)), protocol=protocol, grid=grid,
+                   fixed=fixed, workers=workers)
+        try:
+            runs = spec.runs()  # every combination must be a valid config (an unknown method, say)
+            from koi_sb3.metaworld_env import check_task
+
+            for task in sorted({run.config.task for run in runs}):
+                check_task(task)
+        except ValueError as error:
+            raise ValueError(f"{source}: {error}") from None
+        return spec
+
+    def runs(self) -> list[SweepRun]:
+        """Every combination of the grid, in the spec's order (the last key varies fastest)."""
+        keys = list(self.grid)
+        runs = []
+        for values in itertools.product(*(self.grid[key] for key in keys)):
+            chosen = dict(zip(keys, values, strict=True))
+            settings = {"torch_threads": 1, **self.fixed, **chosen}
+            config = config_for_protocol(self.protocol, **settings)
+            setting = f"{config.method}-{setting_id(config)}"
+            varied = " ".join(f"{key}={_show(value)}" for key, value in chosen.items()
+                              if key not in ("task", "method", "seed"))
+            runs.append(SweepRun(config, self.root / config.task / setting / f"seed{config.seed}",
+                                 f"{config.method} {varied}".strip()))
+        directories = [run.run_dir for run in runs]
+        if len(set(directories)) != len(directories):
+            raise ValueError("two runs of the grid resolve to the same config: a [grid] list repeats a value")
+        return runs
+
+
+def _show(value: Any) -> str:
+    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
+def load_spec(path: str | os.PathLike[str]) -> SweepSpec:
+    """Read and check a TOML sweep spec; errors name the file and what it accepts."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"sweep spec {path} does not exist")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not valid TOML: {error}") from None
+    return SweepSpec.from_dict(data, name=path.stem, source=str(path))
+
+
+def run_status(run_dir: str | os.PathLike[str]) -> RunStatus:
+    """``done`` (final_model.zip), ``failed`` (error.txt), ``partial`` (a checkpoint to resume) or ``new``."""
+    run_dir = Path(run_dir)
+    if (run_dir / "final_model.zip").is_file():
+        return "done"
+    if (run_dir / "error.txt").is_file():
+        return "failed"
+    if (run_dir / "checkpoints" / "state.json").is_file():
+        return "partial"
+    return "new"
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What became of one run: ``done``, ``skipped`` (finished before) or ``failed`` (with the error's last line)."""
+
+    run_dir: str
+    status: Literal["done", "skipped", "failed"]
+    error: str | None = None
+    seconds: float = 0.0
+    final_success: float | None = None
+
+
+def execute_run(config_data: dict[str, Any], run_dir: str) -> RunOutcome:
+    """Train one run (resuming it if it has a checkpoint); a failure is written to ``RUN_DIR/error.txt``.
+
+    A module-level function of plain arguments, so that a process pool and Ray can ship it.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from koi_sb3.pipeline import train
+
+    path = Path(run_dir)
+    if (path / "final_model.zip").is_file():
+        return RunOutcome(run_dir, "skipped")
+    start = time.time()
+    try:
+        result = train(config_from_json(config_data), path, resume=(path / "checkpoints" / "state.json").is_file())
+    except Exception as error:  # one failing run must not stop the sweep
+        path.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path / "error.txt", traceback.format_exc())
+        return RunOutcome(run_dir, "failed", f"{type(error).__name__}: {error}", time.time() - start)
+    (path / "error.txt").unlink(missing_ok=True)
+    final = result.final_evaluation
+    return RunOutcome(run_dir, "done", None, time.time() - start, None if final is None else final.success_rate)
+
+
+def run_sweep(runs: Sequence[SweepRun], *, backend: Backend = "local", workers: int = 2,
+              address: str | None = None, gpus_per_run: float = 0.0,
+              on_finish: Callable[[RunOutcome], None] | None = None) -> list[RunOutcome]:
+    """Execute the runs that are not done; returns an outcome per run (finished runs as ``skipped``).
+
+    ``local``: a pool of ``workers`` spawned processes, one thread each. ``ray``: one task per run
+    with 1 CPU and ``gpus_per_run`` GPUs on the cluster at ``address`` (``"auto"``: the one this
+    machine belongs to; None: a local Ray, or the one already initialised in this process).
+    ``on_finish`` is called with each outcome as it arrives.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    outcomes: list[RunOutcome] = []
+
+    def finished(outcome: RunOutcome) -> None:
+        outcomes.append(outcome)
+        if on_finish is not None:
+            on_finish(outcome)
+
+    todo = []
+    for run in runs:
+        if run_status(run.run_dir) == "done":
+            finished(RunOutcome(str(run.run_dir), "skipped"))
+        else:
+            todo.append((run.config.to_json(), str(run.run_dir.resolve())))
+    if not todo:
+        return outcomes
+    if backend == "ray":
+        _run_on_ray(todo, address, gpus_per_run, finished)
+    else:
+        _run_on_pool(todo, workers, finished)
+    return outcomes
+
+
+def _failed_outside(run_dir: str, error: BaseException) -> RunOutcome:
+    """A run whose worker died before it could record its own error."""
+    path = Path(run_dir)
+    path.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path / "error.txt", "".join(traceback.format_exception(error)))
+    return RunOutcome(run_dir, "failed", f"{type(error).__name__}: {error}")
+
+
+def _run_on_pool(todo: list[tuple[dict[str, Any], str]], workers: int,
+                 finished: Callable[[RunOutcome], None]) -> None:
+    if workers < 1:
+        raise ValueError(f"`workers` must be >= 1, got {workers}")
+    for variable, value in THREAD_VARIABLES.items():  # spawned children inherit them before numpy loads
+        os.environ.setdefault(variable, value)
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(execute_run, config, run_dir): run_dir for config, run_dir in todo}
+        for future in as_completed(futures):
+            try:
+                finished(future.result())
+            except Exception as error:  # a worker that died: the pool reports it here
+                finished(_failed_outside(futures[future], error))
+
+
+def _run_on_ray(todo: list[tuple[dict[str, Any], str]], address: str | None, gpus_per_run: float,
+                finished: Callable[[RunOutcome], None]) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("backend 'ray' needs Ray: pip install 'koi-sb3[ray]'") from None
+    if not ray.is_initialized():
+        ray.init(address=address, log_to_driver=False)
+    task = ray.remote(execute_run).options(num_cpus=1, num_gpus=gpus_per_run, max_retries=0,
+                                           runtime_env={"env_vars": THREAD_VARIABLES})
+    pending = {task.remote(config, run_dir): run_dir for config, run_dir in todo}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        run_dir = pending.pop(ready[0])
+        try:
+            finished(ray.get(ready[0]))
+        except Exception as error:  # the task's process died: Ray reports it here
+            finished(_failed_outside(run_dir, error))
+
+
+def summarise_sweep(spec: SweepSpec, write: bool = True) -> tuple[list[dict[str, Any]], list[tuple[SweepRun, str]]]:
+    """The summary table's records (:func:`koi_sb3.summary.summarise_runs`) over the spec's runs, and the
+    failed runs with their error's last line. With ``write``, ROOT/summary.json and ROOT/learning_curves.png.
+    """
+    from koi_sb3.summary import report_steps_for, summarise_runs
+
+    runs = spec.runs()
+    groups: dict[tuple[str, str], list[Path]] = {}
+    for run in runs:
+        groups.setdefault((run.config.task, run.label), []).append(run.run_dir)
+    records = summarise_runs(groups, report_steps_for(max(run.config.steps for run in runs)))
+    failed = []
+    for run in runs:
+        if run_status(run.run_dir) == "failed":
+            lines = (run.run_dir / "error.txt").read_text().strip().splitlines()
+            failed.append((run, lines[-1] if lines else "unknown error"))
+    if write and records:
+        from koi_sb3.plots import plot_learning_curves
+
+        spec.root.mkdir(parents=True, exist_ok=True)
+        labels = {run.run_dir: run.label for run in runs}
+        evaluated = [run.run_dir for run in runs if (run.run_dir / "evaluations.csv").is_file()]
+        plot_learning_curves(evaluated, spec.root / "learning_curves.png", spec.root / "learning_curves.csv",
+                             label_of=lambda run_dir, _: labels[run_dir])
+        payload = {"records": records, "failed": [{"run_dir": str(run.run_dir), "error": error}
+                                                  for run, error in failed]}
+        atomic_write_text(spec.root / "summary.json", json.dumps(payload, indent=1) + "\n")
+    return records, failed
+

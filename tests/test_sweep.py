@@ -1,0 +1,170 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from koi_sb3.sweep import SweepSpec, load_spec, run_status, run_sweep
+from koi_sb3_cli.main import app
+
+runner = CliRunner()
+
+TINY = {"steps": 300, "bc_steps": 20, "max_episode_steps": 60, "learning_starts": 100, "batch_size": 64,
+        "checkpoint_every": 100, "diagnostics_every": 100, "eval_every": 100, "eval_episodes": 1}
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def toml_value(value):
+    return json.dumps(value)  # JSON scalars and lists of them are TOML too
+
+
+def write_spec(path, root, grid, fixed, **top):
+    lines = [f"root = {toml_value(str(root))}", *(f"{k} = {toml_value(v)}" for k, v in top.items()), "[grid]"]
+    lines += [f"{key} = {toml_value(values)}" for key, values in grid.items()]
+    lines += ["[fixed]", *(f"{key} = {toml_value(value)}" for key, value in fixed.items())]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("sweep_demos")
+    result = invoke("collect", "--task", "drawer-open-v3", "--episodes", "1", "--out", folder)
+    assert result.exit_code == 0, result.output
+    return folder / "demos.npz"
+
+
+def layout(root):
+    """Every run directory under ROOT with the files it holds (names only)."""
+    return {str(p.parent.relative_to(root)): sorted(q.name for q in p.parent.iterdir())
+            for p in Path(root).glob("*/*/seed*/config.json")}
+
+
+def test_seeds_share_a_setting_and_a_changed_setting_gets_a_new_directory(tmp_path):
+    spec = SweepSpec.from_dict({"root": str(tmp_path), "grid": {"method": ["koi", "rot"], "seed": [0, 1]},
+                                "fixed": {"steps": 500}})
+    runs = spec.runs()
+    assert [(r.config.method, r.config.seed) for r in runs] == [("koi", 0), ("koi", 1), ("rot", 0), ("rot", 1)]
+    assert runs[0].run_dir.parent == runs[1].run_dir.parent != runs[2].run_dir.parent
+    assert runs[0].run_dir == tmp_path / "drawer-open-v3" / runs[0].run_dir.parent.name / "seed0"
+    assert all(r.config.torch_threads == 1 and r.config.protocol == "paper" for r in runs)
+    longer = SweepSpec.from_dict({"root": str(tmp_path), "grid": {"method": ["koi", "rot"], "seed": [0, 1]},
+                                  "fixed": {"steps": 600}})
+    assert {r.run_dir for r in longer.runs()}.isdisjoint({r.run_dir for r in runs})
+    again = SweepSpec.from_dict({"root": str(tmp_path), "grid": {"seed": [1, 0], "method": ["rot", "koi"]},
+                                 "fixed": {"steps": 500}})
+    assert {r.run_dir for r in again.runs()} == {r.run_dir for r in runs}  # the order of keys does not matter
+    labelled = SweepSpec.from_dict({"root": str(tmp_path), "grid": {"features": ["standardized", "relative"]}})
+    assert [r.label for r in labelled.runs()] == ["koi features=standardized", "koi features=relative"]
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("colour = 1\n", "unknown key(s) colour; a spec has root, protocol, workers, grid, fixed"),
+    ("[grid]\nmethod = ['koi', 'gail']\n", "unknown method 'gail'"),
+    ("[grid]\nlearning_rat = [0.1]\n", "unknown config field `learning_rat`"),
+    ("[grid]\nseed = 3\n", "[grid] seed takes a non-empty list of values; got 3"),
+    ("[grid]\nseed = [0]\n[fixed]\nseed = 1\n", "`seed` is in both [grid] and [fixed]"),
+    ("[fixed]\nsteps = 'many'\n", "[fixed] `steps` takes an integer; got 'many'"),
+    ("protocol = 'easy'\n", "unknown protocol 'easy'"),
+    ("[grid]\ntask = ['drawer-opne-v3']\n", "unknown Meta-World task 'drawer-opne-v3'"),
+    ("[grid]\nseed = [0, 0]\n", "resolve to the same config"),
+    ("[grid\nseed = [0]\n", "is not valid TOML"),
+])
+def test_a_bad_spec_is_one_clear_error_and_writes_nothing(tmp_path, text, message):
+    spec = tmp_path / "bad.toml"
+    spec.write_text(f"root = {toml_value(str(tmp_path / 'out'))}\n" + text)
+    with pytest.raises(ValueError, match="bad.toml") as error:
+        load_spec(spec)
+    assert message in str(error.value)
+    result = invoke("sweep", spec)
+    assert result.exit_code == 2 and message in result.output and len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+    assert invoke("sweep", tmp_path / "missing.toml").exit_code == 2
+
+
+def test_local_sweep_runs_each_setting_reruns_nothing_and_summarises(tmp_path, demo_file):
+    spec_path = write_spec(tmp_path / "spec.toml", tmp_path / "out", {"method": ["koi", "rot"], "seed": [0]},
+                           {**TINY, "demos": str(demo_file)}, workers=2)
+    result = invoke("sweep", spec_path, "--dry-run")
+    assert result.exit_code == 0 and "2 new" in result.output and "would start 2" in result.output
+    result = invoke("sweep", spec_path)
+    assert result.exit_code == 0, result.output
+    runs = load_spec(spec_path).runs()
+    assert [run_status(r.run_dir) for r in runs] == ["done", "done"]
+    for run in runs:
+        assert json.loads((run.run_dir / "config.json").read_text())["method"] == run.config.method
+        assert not (run.run_dir / "error.txt").exists()
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert sorted(r["method"] for r in summary["records"]) == ["koi", "rot"]
+    assert all(r["success_at"] and r["last_step"] == [300] for r in summary["records"])
+    assert (tmp_path / "out" / "learning_curves.png").exists()
+    # Every existing command works on sweep output.
+    assert invoke("plot", runs[0].run_dir, "--out", tmp_path / "curve.png").exit_code == 0
+
+    stamps = {r.run_dir: (r.run_dir / "final_model.zip").stat().st_mtime_ns for r in runs}
+    again = invoke("sweep", spec_path)
+    assert again.exit_code == 0 and "0 to run" in again.output
+    assert stamps == {r.run_dir: (r.run_dir / "final_model.zip").stat().st_mtime_ns for r in runs}
+    assert [o.status for o in run_sweep(runs)] == ["skipped", "skipped"]
+
+
+def test_a_failing_run_is_recorded_and_does_not_stop_the_others(tmp_path, demo_file):
+    spec_path = write_spec(tmp_path / "spec.toml", tmp_path / "out",
+                           {"demos": [str(demo_file), str(tmp_path / "no_such_demos.npz")]},
+                           {**TINY, "method": "rot"}, workers=2)
+    result = invoke("sweep", spec_path)
+    assert result.exit_code == 1
+    good, bad = load_spec(spec_path).runs()
+    assert run_status(good.run_dir) == "done" and run_status(bad.run_dir) == "failed"
+    assert "no_such_demos.npz" in (bad.run_dir / "error.txt").read_text()
+    assert "failed" in result.output and "no_such_demos.npz" in result.output
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert [f["run_dir"] for f in summary["failed"]] == [str(bad.run_dir)]
+    assert invoke("sweep", spec_path, "--summary").exit_code == 1  # still listed until it succeeds
+
+
+def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, demo_file):
+    spec_path = write_spec(tmp_path / "spec.toml", tmp_path / "out", {"seed": [0]},
+                           {**TINY, "steps": 1500, "checkpoint_every": 200, "method": "rot",
+                            "demos": str(demo_file)}, workers=1)
+    (run,) = load_spec(spec_path).runs()
+    command = [str(Path(sys.executable).with_name("koi-sb3")), "sweep", str(spec_path)]
+    process = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while not (run.run_dir / "checkpoints" / "state.json").exists():
+        assert time.time() < deadline and process.poll() is None, "the run never reached its first checkpoint"
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGKILL)  # the sweep and its worker, mid-run
+    process.wait()
+    assert run_status(run.run_dir) == "partial"
+    checkpoint = json.loads((run.run_dir / "checkpoints" / "state.json").read_text())["num_timesteps"]
+    result = invoke("sweep", spec_path)
+    assert result.exit_code == 0, result.output
+    assert run_status(run.run_dir) == "done"
+    segments = sorted(int(p.name.split("_")[-1]) for p in (run.run_dir / "logs").glob("from_step_*"))
+    assert segments[0] == 0 and segments[-1] >= checkpoint > 0  # it continued, it did not start again
+
+
+def test_ray_backend_writes_the_same_layout(tmp_path, demo_file):
+    ray = pytest.importorskip("ray")
+    fixed = {**TINY, "demos": str(demo_file)}
+    local = write_spec(tmp_path / "local.toml", tmp_path / "local", {"method": ["koi", "rot"]}, fixed)
+    on_ray = write_spec(tmp_path / "ray.toml", tmp_path / "ray", {"method": ["koi", "rot"]}, fixed)
+    assert invoke("sweep", local).exit_code == 0
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        result = invoke("sweep", on_ray, "--backend", "ray")
+    finally:
+        ray.shutdown()
+    assert result.exit_code == 0, result.output
+    assert layout(tmp_path / "ray") == layout(tmp_path / "local") != {}
+    assert json.loads((tmp_path / "ray" / "summary.json").read_text())["records"]
