@@ -18,9 +18,7 @@ import os
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -29,23 +27,11 @@ from typing import Any
 for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
-import numpy as np  # noqa: E402
+from koi_sb3.config import TrainConfig  # noqa: E402
+from koi_sb3.summary import format_steps, report_steps_for  # noqa: E402
+from koi_sb3.sweep import RunOutcome, SweepRun, run_sweep  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def run_one(job: dict[str, Any]) -> str:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from koi_sb3.config import TrainConfig
-    from koi_sb3.pipeline import train
-
-    config = replace(TrainConfig(), **job["config"])
-    run_dir = Path(job["run_dir"])
-    if (run_dir / "final_model.zip").exists():
-        return f"{run_dir} (done before)"
-    # A run that never reached its first checkpoint is started again by `train` itself.
-    train(config, run_dir, resume=(run_dir / "checkpoints" / "state.json").exists())
-    return str(run_dir)
 
 
 def parse_value(text: str) -> Any:
@@ -56,48 +42,15 @@ def parse_value(text: str) -> Any:
     return tuple(value) if isinstance(value, list) else value
 
 
-def steps_to(steps: np.ndarray, success: np.ndarray, threshold: float) -> int | None:
-    reached = np.flatnonzero(success >= threshold)
-    return int(steps[reached[0]]) if reached.size else None
-
-
 def summarise(run_dirs: list[Path], report_steps: list[int]) -> list[dict[str, Any]]:
+    """The summary records, grouping runs by task and their LABEL folder (METHOD or METHOD[VARIANT])."""
     from koi_sb3.plots import read_run
+    from koi_sb3.summary import summarise_runs
 
-    groups: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = {}
+    groups: dict[tuple[str, str], list[Path]] = {}
     for run_dir in run_dirs:
-        config, steps, success = read_run(run_dir)
-        groups.setdefault((config["task"], run_dir.parent.name), []).append((steps, success))
-    results = []
-    for (task, label), runs in sorted(groups.items()):
-        at = {}
-        for step in report_steps:
-            values = [float(np.interp(step, s, v)) for s, v in runs]
-            at[str(step)] = {"mean": float(np.mean(values)), "std": float(np.std(values))}
-        per_seed_mean = [float(np.mean(v)) for _, v in runs]
-        # The evaluation at step 0 is the BC policy's: how far below it does fine-tuning ever fall, and where does
-        # it end? (Positive drop: below BC.)
-        bc_level = [float(v[0]) if s[0] == 0 else None for s, v in runs]
-        worst_drop = [None if b is None or len(v) < 2 else round(b - float(np.min(v[1:])), 4)
-                      for b, (_, v) in zip(bc_level, runs, strict=True)]
-        final_minus_bc = [None if b is None else round(float(v[-1]) - b, 4)
-                          for b, (_, v) in zip(bc_level, runs, strict=True)]
-        results.append({
-            "task": task, "method": label, "seeds": len(runs), "success_at": at,
-            "mean_success": {"mean": float(np.mean(per_seed_mean)), "std": float(np.std(per_seed_mean))},
-            "steps_to_50": [steps_to(s, v, 0.5) for s, v in runs],
-            "steps_to_80": [steps_to(s, v, 0.8) for s, v in runs],
-            "last_step": [int(s[-1]) for s, _ in runs], "bc_success": bc_level,
-            "worst_drop_below_bc": worst_drop, "final_minus_bc": final_minus_bc,
-        })
-    return results
-
-
-def format_steps(values: list[int | None]) -> str:
-    reached = [v for v in values if v is not None]
-    if not reached:
-        return f"never (0/{len(values)})"
-    return f"{np.mean(reached):.0f} ({len(reached)}/{len(values)})"
+        groups.setdefault((read_run(run_dir)[0]["task"], run_dir.parent.name), []).append(run_dir)
+    return summarise_runs(groups, report_steps)
 
 
 def main() -> None:
@@ -123,27 +76,28 @@ def main() -> None:
         return
 
     overrides = dict((key, parse_value(value)) for key, _, value in (s.partition("=") for s in args.settings))
-    jobs: list[dict[str, Any]] = []
+    runs: list[SweepRun] = []
     for task in args.tasks:
         for method in args.methods:
             label = f"{method}[{args.variant}]" if args.variant else method
             for seed in args.seeds:
-                config = {"task": task, "method": method, "seed": seed, "steps": args.steps,
-                          "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "torch_threads": 1,
-                          "checkpoint_every": max(args.steps // 4, 1000), **overrides}
-                jobs.append({"config": config, "run_dir": args.root / task / label / f"seed{seed}"})
+                config = replace(TrainConfig(), task=task, method=method, seed=seed, steps=args.steps,
+                                 eval_every=args.eval_every, eval_episodes=args.eval_episodes, torch_threads=1,
+                                 checkpoint_every=max(args.steps // 4, 1000), **overrides)
+                runs.append(SweepRun(config, args.root / task / label / f"seed{seed}", label))
     start = time.time()
-    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_one, job) for job in jobs]
-        for future in as_completed(futures):
-            print(f"[{time.time() - start:6.0f}s] finished {future.result()}", flush=True)
-    report([job["run_dir"] for job in jobs], args.steps, args.name, overrides, time.time() - start)
+
+    def show(outcome: RunOutcome) -> None:
+        print(f"[{time.time() - start:6.0f}s] {outcome.status} {outcome.run_dir} {outcome.error or ''}", flush=True)
+
+    run_sweep(runs, workers=args.workers, on_finish=show)
+    report([run.run_dir for run in runs], args.steps, args.name, overrides, time.time() - start)
 
 
 def report(run_dirs: list[Path], steps: int, name: str, overrides: dict[str, Any], wall: float) -> None:
     from koi_sb3.plots import plot_learning_curves
 
-    report_steps = sorted({steps // 4, steps // 2, 3 * steps // 4, steps})
+    report_steps = report_steps_for(steps)
     results = summarise(run_dirs, report_steps)
     figure = REPO / "docs" / "figures" / f"{name}.png"
     plot_learning_curves(run_dirs, figure, figure.with_suffix(".csv"), label_of=lambda d, c: d.parent.name)
