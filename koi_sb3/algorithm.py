@@ -45,6 +45,7 @@ from torch.nn import functional as F
 from koi_sb3.buffers import EpisodeRewardReplayBuffer
 from koi_sb3.demos import Demonstration
 from koi_sb3.networks import KOIPolicy
+from koi_sb3.precision import PRECISIONS, Precision, autocast, resolve_precision
 
 __all__ = ["BC_WEIGHT_MODES", "KOIDDPG", "concatenate_samples", "discounted_returns", "straight_through_clamp"]
 
@@ -133,6 +134,10 @@ class KOIDDPG(DDPG):
             not in the public code). The BC policy stays available where the critic does not
             (yet) rate the actor above it, so an actor that drifts from BC on states the
             critic cannot rank does not take the episode with it.
+        precision: ``"fp32"``, ``"bf16"`` (autocast of the actor's and critic's forward passes in
+            updates and BC pretraining; weights, optimiser state, targets, losses and the Q-filter
+            comparison stay fp32) or ``"auto"`` (bf16 only where the device has native bf16: see
+            :mod:`koi_sb3.precision`); ``resolved_precision`` says which one runs.
         success_bonus: added to each step's reward in a successful episode.
         reward_info_key: the info key with the episode's rewards (see the buffer); None
             lets the learner write rewards itself.
@@ -167,6 +172,7 @@ class KOIDDPG(DDPG):
         demo_batch_fraction: float = 0.0,
         bc_on_replay: bool = False,
         bc_proposals: bool = False,
+        precision: Precision = "fp32",
         success_bonus: float = 0.0,
         reward_info_key: str | None = "koi",
         learning_rate: float | Schedule = 1e-4,
@@ -203,6 +209,8 @@ class KOIDDPG(DDPG):
                              f"{target_policy_noise} and {target_noise_clip}")
         if not 0.0 <= demo_batch_fraction < 1.0:
             raise ValueError(f"`demo_batch_fraction` must be in [0, 1), got {demo_batch_fraction}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
         if diagnostics_every < 0:
             raise ValueError(f"`diagnostics_every` must be >= 0, got {diagnostics_every}")
         policy_kwargs = {"net_arch": [256, 256], "n_critics": 2, **(policy_kwargs or {})}
@@ -232,6 +240,7 @@ class KOIDDPG(DDPG):
         self.demo_batch_fraction = demo_batch_fraction
         self.bc_on_replay = bc_on_replay
         self.bc_proposals = bc_proposals
+        self.precision = precision
         self._demo_transitions: ReplayBufferSamples | None = None
         self._demo_transitions_scale: float | None = None
         self._pending_demos = list(demos)
@@ -249,6 +258,7 @@ class KOIDDPG(DDPG):
                              "the episode's end, after VecNormalize has seen only 0 placeholders; use "
                              "VecNormalize(env, norm_reward=False) (observation normalisation works)")
         super()._setup_model()
+        self.resolved_precision = resolve_precision(self.precision, self.device)
         if not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"KOIDDPG needs a Box action space, got {self.action_space}")
         if self.action_noise is None and self.exploration_std > 0:
@@ -327,7 +337,9 @@ class KOIDDPG(DDPG):
             iterator = track(iterator, description="BC pretraining")
         for step in iterator:
             index = th.randint(len(self.demo_observations), (batch_size,), device=self.device)
-            loss = F.mse_loss(self.actor(self.demo_observations[index]), self.demo_actions[index])
+            with self._autocast():
+                predictions = self.actor(self.demo_observations[index])
+            loss = F.mse_loss(predictions.float(), self.demo_actions[index])
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -349,9 +361,13 @@ class KOIDDPG(DDPG):
 
     # ---- the actor loss ---------------------------------------------------------------------------
 
+    def _autocast(self) -> Any:
+        """bf16 autocast for forward passes when ``resolved_precision`` is bf16 (a no-op context otherwise)."""
+        return autocast(self.device, getattr(self, "resolved_precision", "fp32"))
+
     def _q(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """``min`` over the Q heads (the public code's actor and Q-filter use the min), ``(B, 1)``."""
-        return th.cat(self.critic(observations, actions), dim=1).min(dim=1, keepdim=True).values
+        return th.cat(self.critic(observations, actions), dim=1).min(dim=1, keepdim=True).values.float()
 
     def bc_weight(self, observations: th.Tensor, q_policy: th.Tensor,
                   bc_actions: th.Tensor | None = None) -> th.Tensor:
@@ -369,7 +385,7 @@ class KOIDDPG(DDPG):
             return th.tensor(start + (end - start) * progress, device=self.device)
         with th.no_grad():
             if bc_actions is None:
-                bc_actions = self.bc_actor(observations)
+                bc_actions = self.bc_actor(observations).float()
             q_bc = self._q(observations, bc_actions)
             return (q_bc > q_policy.detach()).float().mean()
 
@@ -407,10 +423,10 @@ class KOIDDPG(DDPG):
             # 100 steps costs 100 rows, not 256. One actor forward serves both batches.
             index = th.randint(len(self.demo_observations), (batch,), device=self.device)
             demo_rows, counts = th.unique(index, return_counts=True)
-            outputs = self.actor(th.cat([observations, self.demo_observations[demo_rows]]))
+            outputs = self.actor(th.cat([observations, self.demo_observations[demo_rows]])).float()
             actions, demo_predictions = outputs[:batch], outputs[batch:]
         else:
-            actions = self.actor(observations)
+            actions = self.actor(observations).float()
         policy_means = actions
         if self.actor_noise_std > 0:
             noise = (th.randn_like(actions) * self.actor_noise_std).clamp(-0.3, 0.3)
@@ -418,7 +434,7 @@ class KOIDDPG(DDPG):
         q_policy = self._q(observations, actions)
         if use_bc and self.bc_on_replay and bc_actions is None:
             with th.no_grad():
-                bc_actions = self.bc_actor(observations)
+                bc_actions = self.bc_actor(observations).float()
         lam = self.bc_weight(observations, q_policy, bc_actions)
         loss = -(1.0 - lam) * q_policy.mean()
         stats = {"lambda": float(lam), "q_policy": q_policy.detach().mean().item()}
@@ -452,7 +468,7 @@ class KOIDDPG(DDPG):
         if self.bc_proposals:
             q_bc = th.cat(self.critic_target(next_observations, self.bc_actor(next_observations)), dim=1)
             values = th.maximum(values, q_bc.min(dim=1, keepdim=True).values)
-        return values
+        return values.float()
 
     def select_actions(self, observations: th.Tensor) -> th.Tensor:
         """The actions ``predict`` takes, ``(B, act_dim)`` in [-1, 1]: ``pi(s)``, or with ``bc_proposals`` whichever
@@ -503,11 +519,13 @@ class KOIDDPG(DDPG):
                 replay_data = concatenate_samples(replay_data, demo_data)
                 bc_actions = None if bc_actions is None else th.cat([bc_actions, self._demo_bc_actions(demo_data)])
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-            with th.no_grad():
+            with th.no_grad(), self._autocast():
                 next_q_values = self.next_values(replay_data.next_observations)
+            with th.no_grad():
                 target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
-            current_q_values = self.critic(replay_data.observations, replay_data.actions)
-            critic_loss = th.stack([F.mse_loss(q, target_q_values) for q in current_q_values]).sum()
+            with self._autocast():
+                current_q_values = self.critic(replay_data.observations, replay_data.actions)
+            critic_loss = th.stack([F.mse_loss(q.float(), target_q_values) for q in current_q_values]).sum()
             critic_losses.append(critic_loss.item())
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
@@ -519,7 +537,8 @@ class KOIDDPG(DDPG):
                 # The critic's weights get no gradient from the actor loss (SB3 computes and then
                 # discards it); freezing them skips that part of the backward pass.
                 self.critic.requires_grad_(False)
-                actor_loss, stats = self.actor_loss(replay_data.observations, bc_actions)
+                with self._autocast():
+                    actor_loss, stats = self.actor_loss(replay_data.observations, bc_actions)
                 actor_losses.append(actor_loss.item())
                 stats_log.append(stats)
                 self.actor.optimizer.zero_grad()

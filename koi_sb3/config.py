@@ -164,6 +164,11 @@ class TrainConfig:
     """Env steps after learning_starts with critic-only updates (not in the paper)."""
     bc_loss_form: str = "gaussian-nll"
     """BC term: gaussian-nll (public code) or norm (the paper's ||a_d - pi(s_d)||)."""
+    precision: str = "fp32"
+    """fp32 | bf16 (autocast of the networks' forward passes in updates; fp32 weights and losses) | auto (bf16 only
+    where the device has native bf16); config.json's resolved_precision says which one ran."""
+    device: str = "auto"
+    """Torch device of the networks: auto (CUDA when there is one) | cpu | cuda | cuda:N."""
     torch_threads: int = 0
     """Torch CPU threads; 0 keeps torch's default (use 1 per process for parallel runs)."""
     eval_every: int = 5000
@@ -190,6 +195,8 @@ class TrainConfig:
             raise ValueError(f"unknown net {self.net!r}; choose sb3 or public-code")
         if self.task_variation is not None and not 0 <= self.task_variation < 50:
             raise ValueError(f"`task_variation` must be in [0, 49] or null, got {self.task_variation}")
+        if self.precision not in ("fp32", "bf16", "auto"):
+            raise ValueError(f"unknown precision {self.precision!r}; choose fp32, bf16 or auto")
         if self.marginal not in ("public-code", "paper"):
             raise ValueError(f"unknown marginal preset {self.marginal!r}; choose public-code or paper")
         if self.semantic == "vlm" and not self.vlm_model and self.method in ("koi", "koi-no-mcm"):

@@ -67,6 +67,7 @@ from koi_sb3.keystates import (
 )
 from koi_sb3.metaworld_env import check_task, make_metaworld_env, record_expert_demo
 from koi_sb3.networks import policy_kwargs_for
+from koi_sb3.precision import resolve_precision
 from koi_sb3.rewards import RewardScaler
 from koi_sb3.wrapper import KOIRewardWrapper
 
@@ -310,7 +311,11 @@ def run_metadata() -> dict[str, Any]:
 
 def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
     """The config JSON that config.json stores (and `--dry-run` prints, with ``extra`` entries)."""
-    return dumps(config, **run_metadata(), **extra)
+    from stable_baselines3.common.utils import get_device
+
+    device = get_device(config.device)
+    return dumps(config, **run_metadata(), resolved_device=str(device),
+                 resolved_precision=resolve_precision(config.precision, device), **extra)
 
 
 def _featurizer(config: TrainConfig, demos: Sequence[Demonstration]) -> Any:
@@ -358,6 +363,7 @@ def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration]) -
         tau=config.tau, gamma=config.gamma, train_freq=config.train_freq, n_steps=config.n_steps,
         gradient_steps=config.gradient_steps, demo_batch_fraction=config.demo_batch_fraction,
         bc_on_replay=config.bc_on_replay, bc_proposals=config.bc_proposals,
+        precision=config.precision, device=config.device,  # type: ignore[arg-type]
         policy_kwargs=policy_kwargs_for(config.net, config.net_arch, config.n_critics,
                                         critic_layer_norm=config.critic_layer_norm), seed=config.seed,
     )

@@ -62,7 +62,7 @@ BACKENDS: tuple[str, ...] = ("local", "ray")
 SPEC_KEYS: tuple[str, ...] = ("root", "protocol", "workers", "grid", "fixed")
 RunStatus = Literal["new", "partial", "done", "failed"]
 # Operational fields: they change how a run executes, not what it computes, so not its directory.
-_NOT_IN_SETTING = ("seed", "torch_threads", "keep_replay_buffer", "checkpoint_every")
+_NOT_IN_SETTING = ("seed", "torch_threads", "keep_replay_buffer", "checkpoint_every", "device")
 # One thread per run for every numerical library: with one run per core, more threads only fight.
 THREAD_VARIABLES = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 

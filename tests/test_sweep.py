@@ -7,10 +7,10 @@ import time
 from pathlib import Path
 
 import pytest
+from koi_sb3_cli.main import app
 from typer.testing import CliRunner
 
 from koi_sb3.sweep import SweepSpec, load_spec, run_status, run_sweep
-from koi_sb3_cli.main import app
 
 runner = CliRunner()
 
@@ -81,7 +81,7 @@ def test_seeds_share_a_setting_and_a_changed_setting_gets_a_new_directory(tmp_pa
 def test_a_bad_spec_is_one_clear_error_and_writes_nothing(tmp_path, text, message):
     spec = tmp_path / "bad.toml"
     spec.write_text(f"root = {toml_value(str(tmp_path / 'out'))}\n" + text)
-    with pytest.raises(ValueError, match="bad.toml") as error:
+    with pytest.raises(ValueError, match=r"bad\.toml") as error:
         load_spec(spec)
     assert message in str(error.value)
     result = invoke("sweep", spec)
