@@ -1,6 +1,7 @@
 """What our code costs, measured side by side in one run (ratios, not absolute times).
 
-    python benchmarks/cost.py            # about 5 minutes on 2 cores
+    python benchmarks/cost.py                  # about 6 minutes on 2 cores
+    python benchmarks/cost.py --training-only  # part 3 only, at 256 and 1024 units (bf16 beside fp32)
 
 1. OT reward of one episode, T in {100, 150, 300, 500}, 1 and 5 demos of 100 states:
    `best_demo_rewards` against a loop of `ot.sinkhorn` calls on the same cost matrices
@@ -10,13 +11,15 @@
    The same with an 84x84 render per step (what a pixel pipeline pays).
 3. Training throughput: `KOIDDPG` (Q-filtered BC regulariser on, and off) against SB3's `DDPG` with
    the same network, n-step buffer, batch, update rate and wrapped env, each in its own
-   process (one torch thread), alternating; env steps/s and peak resident memory.
+   process (one torch thread), alternating; env steps/s and peak resident memory; and `KOIDDPG`
+   with bf16 autocast (`precision="bf16"`) against the same fp32 DDPG.
 
 Writes docs/results/cost.json and prints a table last.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -30,8 +33,17 @@ from typing import Any
 
 import numpy as np
 
+from koi_sb3.precision import native_bf16, read_cpu_flags
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
+
+
+def machine() -> str:
+    cpuinfo = Path("/proc/cpuinfo")
+    lines = cpuinfo.read_text().splitlines() if cpuinfo.exists() else []
+    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown CPU")
+    return f"{platform.machine()}, {os.cpu_count()} cores ({model}), Python {platform.python_version()}"
 
 
 def time_call(function: Any, repeats: int) -> float:
@@ -149,17 +161,18 @@ from stable_baselines3.common.noise import NormalActionNoise
 import numpy as np
 from koi_sb3 import KOIDDPG, KOIRewardWrapper, Standardizer
 from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
-algorithm, steps = sys.argv[1], int(sys.argv[2])
+algorithm, steps, width = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 demo = record_expert_demo("drawer-open-v3", render=False)
 env = KOIRewardWrapper(make_metaworld_env("drawer-open-v3", max_steps=150), [demo],
                        featurizer=Standardizer.fit([demo.observations]))
 common = dict(learning_rate=1e-4, buffer_size=150_000, learning_starts=500, batch_size=256, tau=0.01,
-              gamma=0.99, train_freq=2, seed=0, policy_kwargs={"net_arch": [256, 256], "n_critics": 2})
+              gamma=0.99, train_freq=2, seed=0, policy_kwargs={"net_arch": [width, width], "n_critics": 2})
 if algorithm == "ddpg":
     model = DDPG("MlpPolicy", env, n_steps=3, action_noise=NormalActionNoise(np.zeros(4), 0.1 * np.ones(4)),
                  **common)
-elif algorithm == "koiddpg":
-    model = KOIDDPG("MlpPolicy", env, demos=[demo], n_steps=3, bc_weight_mode="qfilter", **common)
+elif algorithm in ("koiddpg", "koiddpg_bf16"):
+    model = KOIDDPG("MlpPolicy", env, demos=[demo], n_steps=3, bc_weight_mode="qfilter",
+                    precision="bf16" if algorithm == "koiddpg_bf16" else "fp32", **common)
     model.pretrain_bc(steps=10)
 else:  # the episode-aware buffer alone: regulariser off, DDPG's a = pi(s) in the actor loss
     model = KOIDDPG("MlpPolicy", env, demos=[demo], n_steps=3, bc_weight_mode="off", actor_noise_std=0.0, **common)
@@ -172,30 +185,57 @@ print(json.dumps({"steps_per_s": steps / elapsed,
 """
 
 
-def bench_training(steps: int = 3000, repeats: int = 3) -> dict[str, Any]:
-    results: dict[str, list[dict[str, float]]] = {"ddpg": [], "koiddpg": [], "koiddpg_regulariser_off": []}
+def bench_training(steps: int = 3000, repeats: int = 3, width: int = 256) -> dict[str, Any]:
+    results: dict[str, list[dict[str, float]]] = {"ddpg": [], "koiddpg": [], "koiddpg_regulariser_off": [],
+                                                  "koiddpg_bf16": []}
     for _ in range(repeats):
         for algorithm in results:
-            output = subprocess.run([sys.executable, "-c", TRAIN_SNIPPET, algorithm, str(steps)], check=True,
-                                    capture_output=True, text=True, cwd=REPO).stdout
+            output = subprocess.run([sys.executable, "-c", TRAIN_SNIPPET, algorithm, str(steps), str(width)],
+                                    check=True, capture_output=True, text=True, cwd=REPO).stdout
             results[algorithm].append(json.loads(output.strip().splitlines()[-1]))
     summary: dict[str, Any] = {name: {"steps_per_s": float(np.median([r["steps_per_s"] for r in runs])),
                       "peak_rss_mib": float(max(r["peak_rss_mib"] for r in runs))} for name, runs in results.items()}
     summary["wall_time_ratio"] = summary["ddpg"]["steps_per_s"] / summary["koiddpg"]["steps_per_s"]
     summary["wall_time_ratio_regulariser_off"] = (summary["ddpg"]["steps_per_s"]
                                                   / summary["koiddpg_regulariser_off"]["steps_per_s"])
+    summary["bf16_speedup_over_ddpg_fp32"] = summary["koiddpg_bf16"]["steps_per_s"] / summary["ddpg"]["steps_per_s"]
+    summary["width"] = width
     return summary
 
 
+def print_training(training: dict[str, Any]) -> None:
+    print(f"training env steps/s, {training['width']}-unit layers: DDPG {training['ddpg']['steps_per_s']:.1f}, "
+          f"KOIDDPG {training['koiddpg']['steps_per_s']:.1f}, wall-time ratio {training['wall_time_ratio']:.2f} "
+          f"(regulariser off: {training['wall_time_ratio_regulariser_off']:.2f}); KOIDDPG bf16 "
+          f"{training['koiddpg_bf16']['steps_per_s']:.1f}, {training['bf16_speedup_over_ddpg_fp32']:.2f}x DDPG fp32 "
+          f"(bf16 native here: {native_bf16('cpu')}); peak RSS DDPG {training['ddpg']['peak_rss_mib']:.0f} MiB, "
+          f"KOIDDPG {training['koiddpg']['peak_rss_mib']:.0f} MiB")
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--training-only", action="store_true",
+                        help="only part 3, at 256- and 1024-unit layers; writes docs/results/cost_training.json")
+    args = parser.parse_args()
     start = time.time()
+    if args.training_only:
+        runs = [bench_training(steps=2000, repeats=2), bench_training(steps=600, repeats=2, width=1024)]
+        flags = sorted(read_cpu_flags() & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"})
+        out = REPO / "docs" / "results" / "cost_training.json"
+        out.write_text(json.dumps({"command": "python benchmarks/cost.py --training-only", "machine": machine(),
+                                   "cpu_flags": flags, "date": time.strftime("%Y-%m-%d"),
+                                   "wall_seconds": round(time.time() - start), "training": runs}, indent=1) + "\n")
+        for training in runs:
+            print_training(training)
+        print(f"wrote {out}")
+        return
     ot_rows = bench_ot()
     wrapper = bench_wrapper()
     wrapper_rendering = bench_wrapper(episodes=6, render=True)
     training = bench_training()
     payload = {
         "command": "python benchmarks/cost.py",
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
+        "machine": machine(),
         "date": time.strftime("%Y-%m-%d"), "wall_seconds": round(time.time() - start),
         "ot": ot_rows, "wrapper": wrapper, "wrapper_rendering": wrapper_rendering, "training": training,
         "peak_rss_of_this_process_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -213,11 +253,7 @@ def main() -> None:
               f"wrapped {row['wrapped_steps_per_s']:.0f}, overhead {row['overhead']:.1%} "
               f"(OT {row['ot_ms_per_episode']:.2f} ms per episode, "
               f"{row['ot_share_of_bare_episode']:.1%} of a bare one)")
-    print(f"training env steps/s: DDPG {training['ddpg']['steps_per_s']:.1f}, "
-          f"KOIDDPG {training['koiddpg']['steps_per_s']:.1f}, wall-time ratio {training['wall_time_ratio']:.2f} "
-          f"(regulariser off: {training['wall_time_ratio_regulariser_off']:.2f}); "
-          f"peak RSS DDPG {training['ddpg']['peak_rss_mib']:.0f} MiB, "
-          f"KOIDDPG {training['koiddpg']['peak_rss_mib']:.0f} MiB")
+    print_training(training)
     print(f"wrote {out}")
 
 

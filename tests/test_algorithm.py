@@ -528,3 +528,14 @@ def test_bc_proposals_learn_save_and_load(cartpole_demo, tmp_path):
     observations = th.as_tensor(np.random.default_rng(0).normal(size=(16, 4)), dtype=th.float32)
     with th.no_grad():
         assert th.allclose(loaded.select_actions(observations), model.select_actions(observations))
+
+
+def test_adam_runs_its_fused_kernel_unless_told_otherwise(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
+    assert model.actor.optimizer.defaults["fused"] and model.critic.optimizer.defaults["fused"]
+    plain = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo],
+                    policy_kwargs={"optimizer_kwargs": {"fused": False}}, **SMALL)
+    assert not plain.actor.optimizer.defaults["fused"]
+    sgd = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo],
+                  policy_kwargs={"optimizer_class": th.optim.SGD}, **SMALL)
+    assert isinstance(sgd.actor.optimizer, th.optim.SGD)

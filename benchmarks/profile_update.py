@@ -1,0 +1,192 @@
+"""Where the time of one training step goes, fp32 against bf16, beside a minimal plain-torch update.
+
+    python benchmarks/profile_update.py                 # 256-unit layers (the default), one thread
+    python benchmarks/profile_update.py --width 1024    # the paper's layers
+
+For `KOIDDPG` on Meta-World drawer-open state observations (batch 256, two Q heads, the
+Q-filtered BC term) it times, per update: the whole update, and inside it the matrix products,
+the optimiser steps and everything else (torch.profiler's self CPU time by operator), and the
+replay sampling; per env step: the simulator, the policy's inference and the episode-end OT
+reward (spread over the episode's steps). The plain-torch reference is the same networks and
+batch with a DDPG update and nothing else: the floor the library's update is measured against.
+fp32 and bf16 alternate in one process, so their ratio is measured under the same load.
+Writes docs/results/profile_update_WIDTH.json and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
+from torch import nn  # noqa: E402
+
+from koi_sb3.precision import autocast, read_cpu_flags  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def median_ms(function: Any, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times) * 1e3)
+
+
+def profile_shares(function: Any, repeats: int) -> dict[str, float]:
+    """Self CPU time per call (ms) of matrix products, the optimiser steps and all other operators.
+
+    An operator counts as the optimiser's when it runs inside ``Optimizer.step`` (torch.profiler's
+    record_function range); matrix products are ``mm``/``addmm``/``bmm`` wherever they run.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    function()
+    with profile(activities=[ProfilerActivity.CPU]) as profiler:
+        for _ in range(repeats):
+            function()
+    shares = {"matmul": 0.0, "optimizer": 0.0, "other_ops": 0.0}
+    for event in profiler.events():
+        if not event.name.startswith("aten::"):
+            continue
+        parent, in_optimizer = event.cpu_parent, False
+        while parent is not None and not in_optimizer:
+            in_optimizer = parent.name.startswith("Optimizer.step")
+            parent = parent.cpu_parent
+        bucket = ("optimizer" if in_optimizer else
+                  "matmul" if event.name in ("aten::mm", "aten::addmm", "aten::bmm") else "other_ops")
+        shares[bucket] += event.self_cpu_time_total / 1e3 / repeats
+    return shares
+
+
+def build(width: int, precision: str) -> tuple[Any, Any, Any]:
+    from koi_sb3 import KOIDDPG, KOIRewardWrapper
+    from koi_sb3.features import RelativeMetaWorldFeatures
+    from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
+
+    demo = record_expert_demo("drawer-open-v3", render=False, action_repeat=2)
+    assert demo is not None
+    env = KOIRewardWrapper(make_metaworld_env("drawer-open-v3", task_variation=None, action_repeat=2), [demo],
+                           featurizer=RelativeMetaWorldFeatures.fit([demo.observations]))
+    model = KOIDDPG("MlpPolicy", env, demos=[demo], learning_starts=1000, batch_size=256, seed=0,
+                    precision=precision, policy_kwargs={"net_arch": [width, width]})  # type: ignore[arg-type]
+    model.pretrain_bc(steps=10)
+    model.learn(1200)  # fills the buffer past learning_starts
+    return model, env, demo
+
+
+class PlainDDPG:
+    """The same actor, twin critics and batch as KOIDDPG, with nothing but a DDPG update."""
+
+    def __init__(self, obs_dim: int, act_dim: int, width: int) -> None:
+        def mlp(inputs: int, outputs: int, tanh: bool) -> nn.Sequential:
+            layers: list[nn.Module] = [nn.Linear(inputs, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU(),
+                                       nn.Linear(width, outputs)]
+            return nn.Sequential(*layers, *([nn.Tanh()] if tanh else []))
+
+        self.actor, self.actor_target = mlp(obs_dim, act_dim, True), mlp(obs_dim, act_dim, True)
+        self.critics = nn.ModuleList([mlp(obs_dim + act_dim, 1, False) for _ in range(2)])
+        self.critic_targets = nn.ModuleList([mlp(obs_dim + act_dim, 1, False) for _ in range(2)])
+        self.actor_optimizer = th.optim.Adam(self.actor.parameters(), lr=1e-4, fused=True)
+        self.critic_optimizer = th.optim.Adam(self.critics.parameters(), lr=1e-4, fused=True)
+        rng = np.random.default_rng(0)
+        self.data = [th.as_tensor(rng.normal(size=shape), dtype=th.float32) for shape in
+                     ((256, obs_dim), (256, act_dim), (256, 1), (256, obs_dim))]
+
+    def update(self, precision: str) -> None:
+        obs, actions, rewards, next_obs = self.data
+        device = th.device("cpu")
+        with th.no_grad(), autocast(device, precision):
+            next_input = th.cat([next_obs, self.actor_target(next_obs)], dim=1)
+            target = rewards + 0.99 * th.min(*[q(next_input) for q in self.critic_targets]).float()
+        with autocast(device, precision):
+            values = [q(th.cat([obs, actions], dim=1)).float() for q in self.critics]
+        critic_loss = sum(nn.functional.mse_loss(v, target) for v in values)
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()  # type: ignore[union-attr]
+        self.critic_optimizer.step()
+        with autocast(device, precision):
+            actor_loss = -self.critics[0](th.cat([obs, self.actor(obs)], dim=1)).float().mean()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        with th.no_grad():
+            for target_net, net in ((self.actor_target, self.actor), (self.critic_targets, self.critics)):
+                for p_target, p in zip(target_net.parameters(), net.parameters(), strict=True):
+                    p_target.lerp_(p, 0.01)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--width", type=int, default=256)
+    parser.add_argument("--repeats", type=int, default=60)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    model, env, _ = build(args.width, "fp32")
+    plain = PlainDDPG(39, 4, args.width)
+    observation = env.reset()[0]
+    rows: dict[str, dict[str, float]] = {}
+    for _ in range(2):  # alternate fp32 and bf16 twice under the same load; keep the faster of each
+        for precision in ("fp32", "bf16"):
+            model.resolved_precision = precision
+            update = median_ms(lambda: model.train(gradient_steps=1, batch_size=256), args.repeats)
+            shares = profile_shares(lambda: model.train(gradient_steps=1, batch_size=256), args.repeats // 2)
+            reference = median_ms(lambda p=precision: plain.update(p), args.repeats)
+            row = {"update_ms": update, **{f"{k}_ms": v for k, v in shares.items()}, "plain_torch_update_ms": reference}
+            previous = rows.get(precision)
+            if previous is None or update < previous["update_ms"]:
+                rows[precision] = row
+    assert model.replay_buffer is not None
+    sampling = median_ms(lambda: model.replay_buffer.samples_at(*model.replay_buffer.sample_slots(256)),
+                         args.repeats)
+
+    def env_step() -> None:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+
+    env.reset()
+    env_step_ms = median_ms(env_step, 300)
+    inference = median_ms(lambda: model.predict(observation, deterministic=False), 300)
+    episode = [env.reset()[0]] + [env.step(env.action_space.sample())[0] for _ in range(140)]
+    ot_episode = median_ms(lambda: env.episode_rewards(np.asarray(episode)), 20)
+    flags = sorted(read_cpu_flags() & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx_vnni"})
+    payload = {
+        "command": f"python benchmarks/profile_update.py --width {args.width}",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or 'cpu'}",
+        "cpu_model": next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                           if line.startswith("model name")), None) if Path("/proc/cpuinfo").exists() else None,
+        "cpu_flags": flags, "torch": th.__version__, "threads": 1, "width": args.width,
+        "date": time.strftime("%Y-%m-%d"), "per_update": rows,
+        "bf16_speedup_update": rows["fp32"]["update_ms"] / rows["bf16"]["update_ms"],
+        "bf16_speedup_plain_torch": rows["fp32"]["plain_torch_update_ms"] / rows["bf16"]["plain_torch_update_ms"],
+        "per_env_step_ms": {"replay_sampling_per_update": sampling, "env_step": env_step_ms,
+                            "policy_inference": inference, "ot_reward_per_step": ot_episode / len(episode)},
+    }
+    out = REPO / "docs" / "results" / f"profile_update_{args.width}.json"
+    out.write_text(json.dumps(payload, indent=1) + "\n")
+    print(f"width {args.width}, one thread, {payload['cpu_model']} ({', '.join(flags)})")
+    print(f"{'ms per update':28s} {'fp32':>8s} {'bf16':>8s}")
+    for key in rows["fp32"]:
+        print(f"{key:28s} {rows['fp32'][key]:8.2f} {rows['bf16'][key]:8.2f}")
+    print(f"bf16 speed-up: KOIDDPG update {payload['bf16_speedup_update']:.2f}x, "
+          f"plain torch {payload['bf16_speedup_plain_torch']:.2f}x")
+    for key, value in payload["per_env_step_ms"].items():
+        print(f"{key:28s} {value:8.3f} ms")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
