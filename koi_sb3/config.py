@@ -195,6 +195,10 @@ class TrainConfig:
             raise ValueError(f"unknown net {self.net!r}; choose sb3 or public-code")
         if self.task_variation is not None and not 0 <= self.task_variation < 50:
             raise ValueError(f"`task_variation` must be in [0, 49] or null, got {self.task_variation}")
+        if self.bc_weight_mode not in ("qfilter", "constant", "linear", "off"):
+            raise ValueError(f"unknown bc_weight_mode {self.bc_weight_mode!r}; choose qfilter, constant, linear or off")
+        if self.bc_loss_form not in ("gaussian-nll", "norm"):
+            raise ValueError(f"unknown bc_loss_form {self.bc_loss_form!r}; choose gaussian-nll or norm")
         if self.precision not in ("fp32", "bf16", "auto"):
             raise ValueError(f"unknown precision {self.precision!r}; choose fp32, bf16 or auto")
         if self.marginal not in ("public-code", "paper"):
