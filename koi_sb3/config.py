@@ -102,9 +102,9 @@ class TrainConfig:
     """Override of the method's motion source: flow | uniform | state | none."""
     marginal: str = "public-code"
     """Marginal preset: public-code (variances, uniform floor) or paper (std devs, no floor)."""
-    features: str = "standardized"
-    """OT features: standardized (z-scored on the demos) | raw observations | relative (Meta-World positions
-    relative to the object and goal, z-scored: see koi_sb3.features.RelativeMetaWorldFeatures)."""
+    features: str = "relative"
+    """OT features: relative (Meta-World positions relative to the object and goal, z-scored on the demos: see
+    koi_sb3.features.RelativeMetaWorldFeatures) | standardized (the 39 values z-scored) | raw observations."""
     feature_min_std: float = 0.05
     """Floor of the standardiser's per-dimension std (observation units)."""
     reward_target: float = 10.0
@@ -155,9 +155,9 @@ class TrainConfig:
     """Share of each update's batch taken from the demo's own transitions (RLPD; the public code: 0)."""
     bc_on_replay: bool = False
     """Also pull the actor toward the frozen BC policy on replay states, weighted by lam (not in the public code)."""
-    bc_proposals: bool = False
+    bc_proposals: bool = True
     """Act, evaluate and bootstrap with whichever of pi(s) and the frozen BC policy's action the critic rates
-    higher (IBRL; not in the public code)."""
+    higher (IBRL; not in the public code: docs/benchmarks.md has the measured reason)."""
     gradient_steps: int = 1
     """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0
@@ -250,6 +250,8 @@ def config_from_json(data: dict[str, Any]) -> TrainConfig:
         # Written before protocols existed: that code had the fixed variation and no target smoothing.
         values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation",
                   **values}
+    # Written before these fields existed: the code then had the defaults of the time.
+    values = {"bc_proposals": False, "features": "standardized", **values}
     return TrainConfig(**values)
 
 

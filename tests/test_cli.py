@@ -117,6 +117,12 @@ def test_configs_from_before_protocols_keep_their_setting():
     assert (old.protocol, old.task_variation, old.action_repeat, old.target_policy_noise) == (
         "fixed-variation", 0, 1, 0.0)
     assert config_from_json(TrainConfig(steps=5).to_json()) == TrainConfig(steps=5)
+    # A paper-protocol run from before IBRL proposals and relative features were the default resumes as it began.
+    before = {key: value for key, value in TrainConfig(features="standardized").to_json().items()
+              if key not in ("bc_proposals", "precision", "device")}
+    resumed = config_from_json(before)
+    assert (resumed.bc_proposals, resumed.features, resumed.precision) == (False, "standardized", "fp32")
+    assert TrainConfig().bc_proposals and TrainConfig().features == "relative"
 
 
 def test_keystates_command(demo_file):
