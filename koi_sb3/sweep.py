@@ -6,7 +6,7 @@ protocol preset and the output root. Every key under ``[grid]`` and ``[fixed]`` 
 
     root = "runs/sweeps/drawer"      # relative to the working directory
     protocol = "paper"               # the preset the other fields go on top of
-    workers = 2                      # local processes (one thread each); Ray ignores it
+    workers = 2                      # local processes, one thread each (default: the cores); Ray ignores it
 
     [grid]
     task = ["drawer-open-v3", "bin-picking-v3"]
@@ -95,7 +95,7 @@ class SweepSpec:
     protocol: str = "paper"
     grid: dict[str, tuple[Any, ...]] = field(default_factory=dict)
     fixed: dict[str, Any] = field(default_factory=dict)
-    workers: int = 2
+    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], name: str = "sweep", source: str = "the spec") -> SweepSpec:
@@ -106,7 +106,7 @@ class SweepSpec:
         protocol = data.get("protocol", "paper")
         if protocol not in PROTOCOLS:
             raise ValueError(f"{source}: unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
-        workers = data.get("workers", 2)
+        workers = data.get("workers", os.cpu_count() or 1)
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise ValueError(f"{source}: `workers` takes an integer >= 1; got {workers!r}")
         grid_table, fixed_table = data.get("grid", {}), data.get("fixed", {})
