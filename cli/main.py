@@ -453,14 +453,14 @@ def print_summary(records: list[dict[str, Any]]) -> None:
         console.print("no evaluations yet")
         return
     steps = list(records[0]["success_at"])
-    table = Table("task", "setting", "seeds", *(f"@ {s}" for s in steps), "all evals", "to 50%", "to 80%",
-                  "BC", "largest fall below BC")
+    table = Table("task", "setting", "seeds", *(f"@{s}" for s in steps), "all evals", "to 50%", "to 80%",
+                  "BC", "most below BC")
     for record in records:
-        cells = [f"{record['success_at'][s]['mean']:.2f} ± {record['success_at'][s]['std']:.2f}" for s in steps]
+        cells = [f"{record['success_at'][s]['mean']:.2f}±{record['success_at'][s]['std']:.2f}" for s in steps]
         bc = [f"{b:.2f}" for b in record["bc_success"] if b is not None]
         drops = [f"{d:+.2f}" for d in record["worst_drop_below_bc"] if d is not None]
         table.add_row(record["task"], escape(record["method"]), str(record["seeds"]), *cells,
-                      f"{record['mean_success']['mean']:.2f} ± {record['mean_success']['std']:.2f}",
+                      f"{record['mean_success']['mean']:.2f}±{record['mean_success']['std']:.2f}",
                       format_steps(record["steps_to_50"]), format_steps(record["steps_to_80"]),
                       ", ".join(bc), ", ".join(drops))
     console.print(table)
