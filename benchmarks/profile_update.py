@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
+from cost import machine, time_call  # noqa: E402 (benchmarks/ is the script's folder)
 from torch import nn  # noqa: E402
 
 from koi_sb3.precision import autocast, read_cpu_flags  # noqa: E402
@@ -37,12 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def median_ms(function: Any, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times) * 1e3)
+    return time_call(function, repeats) * 1e3
 
 
 def profile_shares(function: Any, repeats: int) -> dict[str, float]:
@@ -165,10 +160,7 @@ def main() -> None:
     flags = sorted(read_cpu_flags() & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx_vnni"})
     payload = {
         "command": f"python benchmarks/profile_update.py --width {args.width}",
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or 'cpu'}",
-        "cpu_model": next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                           if line.startswith("model name")), None) if Path("/proc/cpuinfo").exists() else None,
-        "cpu_flags": flags, "torch": th.__version__, "threads": 1, "width": args.width,
+        "machine": machine(), "cpu_flags": flags, "torch": th.__version__, "threads": 1, "width": args.width,
         "date": time.strftime("%Y-%m-%d"), "per_update": rows,
         "bf16_speedup_update": rows["fp32"]["update_ms"] / rows["bf16"]["update_ms"],
         "bf16_speedup_plain_torch": rows["fp32"]["plain_torch_update_ms"] / rows["bf16"]["plain_torch_update_ms"],
@@ -177,7 +169,7 @@ def main() -> None:
     }
     out = REPO / "docs" / "results" / f"profile_update_{args.width}.json"
     out.write_text(json.dumps(payload, indent=1) + "\n")
-    print(f"width {args.width}, one thread, {payload['cpu_model']} ({', '.join(flags)})")
+    print(f"width {args.width}, one thread, {payload['machine']} ({', '.join(flags)})")
     print(f"{'ms per update':28s} {'fp32':>8s} {'bf16':>8s}")
     for key in rows["fp32"]:
         print(f"{key:28s} {rows['fp32'][key]:8.2f} {rows['bf16'][key]:8.2f}")

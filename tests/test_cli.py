@@ -2,28 +2,14 @@ import csv
 import json
 
 import pytest
-from koi_sb3_cli.main import app
-from typer.testing import CliRunner
+from clitools import invoke
 
 from koi_sb3.config import TrainConfig
 from koi_sb3.pipeline import train
 
-runner = CliRunner()
 TINY = ["--set", "max_episode_steps=60", "--set", "learning_starts=100", "--set", "batch_size=64",
         "--set", "checkpoint_every=200", "--set", "diagnostics_every=200", "--bc-steps", "20", "--eval-every", "200",
         "--eval-episodes", "1"]
-
-
-def invoke(*args):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
-
-
-@pytest.fixture(scope="module")
-def demo_file(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("demos")
-    result = invoke("collect", "--task", "drawer-open-v3", "--episodes", "1", "--out", folder)
-    assert result.exit_code == 0, result.output
-    return folder / "demos.npz"
 
 
 @pytest.mark.parametrize("command", ["collect", "keystates", "train", "evaluate", "plot", "reward", "diagnose"])

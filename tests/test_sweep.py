@@ -7,19 +7,12 @@ import time
 from pathlib import Path
 
 import pytest
-from koi_sb3_cli.main import app
-from typer.testing import CliRunner
+from clitools import invoke
 
 from koi_sb3.sweep import SweepSpec, load_spec, run_status, run_sweep
 
-runner = CliRunner()
-
 TINY = {"steps": 300, "bc_steps": 20, "max_episode_steps": 60, "learning_starts": 100, "batch_size": 64,
         "checkpoint_every": 100, "diagnostics_every": 100, "eval_every": 100, "eval_episodes": 1}
-
-
-def invoke(*args):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
 
 
 def toml_value(value):
@@ -32,14 +25,6 @@ def write_spec(path, root, grid, fixed, **top):
     lines += ["[fixed]", *(f"{key} = {toml_value(value)}" for key, value in fixed.items())]
     path.write_text("\n".join(lines) + "\n")
     return path
-
-
-@pytest.fixture(scope="module")
-def demo_file(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("sweep_demos")
-    result = invoke("collect", "--task", "drawer-open-v3", "--episodes", "1", "--out", folder)
-    assert result.exit_code == 0, result.output
-    return folder / "demos.npz"
 
 
 def layout(root):
