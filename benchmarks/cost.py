@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from koi_sb3.episode_rewards import EpisodeRewards
 from koi_sb3.precision import native_bf16, read_cpu_flags
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -122,7 +123,7 @@ def bench_wrapper(episodes: int = 20, render: bool = False) -> dict[str, Any]:
     ot_times: list[float] = []
     episode_rewards = wrapped.episode_rewards
 
-    def timed_episode_rewards(observations: np.ndarray) -> dict[str, Any]:
+    def timed_episode_rewards(observations: np.ndarray) -> EpisodeRewards:
         start = time.perf_counter()
         result = episode_rewards(observations)
         ot_times.append(time.perf_counter() - start)

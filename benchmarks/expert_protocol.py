@@ -55,10 +55,10 @@ def reward_preference(task: str, episodes: int, seed: int) -> dict[str, float]:
     fraction of variations where the expert's summed OT reward is the higher one.
     """
     from koi_sb3 import KOIRewardWrapper, compute_key_states
-    from koi_sb3.config import TASK_FLAGS
     from koi_sb3.features import Featurizer, RelativeMetaWorldFeatures, Standardizer
     from koi_sb3.keystates import InfoFlagSemantic
     from koi_sb3.metaworld_env import import_metaworld, make_metaworld_env, record_expert_demo
+    from koi_sb3.suites.metaworld import TASK_FLAGS
 
     demo = record_expert_demo(task, 0, max_steps=150, render=True, action_repeat=2)
     assert demo is not None

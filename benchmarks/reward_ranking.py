@@ -45,11 +45,11 @@ def rollout(task: str, flag: str | None, move: bool, steps: int = 150) -> np.nda
 
 
 def main() -> None:
-    from koi_sb3.config import TASK_FLAGS
     from koi_sb3.features import Standardizer
     from koi_sb3.keystates import InfoFlagSemantic, compute_key_states
     from koi_sb3.metaworld_env import record_expert_demo
     from koi_sb3.rewards import ot_rewards
+    from koi_sb3.suites.metaworld import TASK_FLAGS
 
     rows: list[dict[str, Any]] = []
     for task in TASKS:

@@ -36,7 +36,8 @@ from cost import machine  # noqa: E402 (benchmarks/ is the script's folder)
 from koi_sb3.algorithm import KOIDDPG  # noqa: E402
 from koi_sb3.demos import load_demos  # noqa: E402
 from koi_sb3.keystates import load_key_states  # noqa: E402
-from koi_sb3.pipeline import build_training_env, key_states_for, load_run_config, make_task_env  # noqa: E402
+from koi_sb3.pipeline import build_training_env, key_states_for, make_task_env  # noqa: E402
+from koi_sb3.run_dir import load_run_config  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -59,7 +60,8 @@ def rollouts(model: KOIDDPG, config: Any, episodes: int, noise: float, policy: s
     out = []
     for _ in range(episodes):
         observation, _ = env.reset()
-        states, done, total, info = [], False, 0.0, {}
+        states, done, total = [], False, 0.0
+        info: dict[str, Any] = {}
         while not done:
             with th.no_grad():
                 action = actor(th.as_tensor(observation[None], dtype=th.float32)).numpy()[0]

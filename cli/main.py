@@ -1,6 +1,8 @@
-"""`koi-sb3`: collect demos, compute key states, train, evaluate and plot, on Meta-World.
+"""`koi-sb3`: collect demos, compute key states, train, evaluate and plot, on Meta-World or any gymnasium env.
 
-Each command parses options, builds a config and calls the library (koi_sb3.pipeline).
+Each command parses options, builds a config and calls the library (koi_sb3.pipeline,
+koi_sb3.suites, koi_sb3.demo_sources). Library errors name config fields (`vlm_model`);
+the CLI names the option that sets each one (--model) when it prints them.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ import functools
 import inspect
 import itertools
 import json
+import re
 import time
 import warnings
 from collections.abc import Callable
@@ -32,7 +35,8 @@ for _module in ("gymnasium.utils.passive_env_checker", "metaworld.policies.polic
     warnings.filterwarnings("ignore", category=UserWarning, module=_module)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="KOI (key-state guided online imitation) on Meta-World with Stable-Baselines3.")
+                  help="KOI (key-state guided online imitation) with Stable-Baselines3, on Meta-World or any "
+                       "gymnasium env.")
 console = Console()
 errors = Console(stderr=True, soft_wrap=True)  # one unbroken line per error
 F = TypeVar("F", bound=Callable[..., Any])
@@ -55,6 +59,33 @@ def field_help() -> dict[str, str]:
 HELP = field_help()
 
 
+# Config fields that have an option of their own; any other field is set with --set FIELD=VALUE.
+FIELD_OPTIONS = {
+    "demos": "--demos", "vlm_model": "--model", "vlm_base_url": "--base-url", "semantic_flags": "--subgoal-keys",
+    "semantic_indices": "--indices", "env_kwargs": "--env-kwargs", "success_key": "--success-key",
+    "bc_steps": "--bc-steps", "bc_weight_mode": "--bc-weight-mode", "eval_every": "--eval-every",
+    "eval_episodes": "--eval-episodes", "keep_replay_buffer": "--keep-buffer", "steps": "--steps",
+}
+
+
+def as_cli_message(message: str) -> str:
+    """A library message with each backticked config field named by the option that sets it.
+
+    Example:
+        >>> as_cli_message("semantic=vlm needs `vlm_model`; set `max_episode_steps`")
+        'semantic=vlm needs `--model`; set `--set max_episode_steps=...`'
+    """
+    names = {f.name for f in fields(TrainConfig)}
+
+    def option(match: re.Match[str]) -> str:
+        name = match.group(1)
+        if name not in names:
+            return match.group(0)
+        return f"`{FIELD_OPTIONS.get(name, f'--set {name}=...')}`"
+
+    return re.sub(r"`([a-z_]+)`", option, message)
+
+
 def friendly_errors(command: F) -> F:
     """Turn library errors on bad input into one clear line and a non-zero exit."""
     @functools.wraps(command)
@@ -64,10 +95,10 @@ def friendly_errors(command: F) -> F:
         except typer.Exit:
             raise  # a command's own exit status (typer.Exit is a RuntimeError)
         except (ValueError, KeyError, FileNotFoundError, FileExistsError) as error:
-            errors.print(f"[red]error:[/red] {escape(str(error))}")
+            errors.print(f"[red]error:[/red] {escape(as_cli_message(str(error)))}")
             raise typer.Exit(2) from error
         except (RuntimeError, OSError) as error:  # includes VLMError
-            errors.print(f"[red]error:[/red] {escape(str(error))}")
+            errors.print(f"[red]error:[/red] {escape(as_cli_message(str(error)))}")
             raise typer.Exit(1) from error
     return wrapper  # type: ignore[return-value]
 
@@ -105,33 +136,181 @@ def parse_setting(text: str) -> tuple[str, Any]:
         raise ValueError(f"--set {text}: {error}") from None
 
 
+# ---- which env: --task (a suite's task, Meta-World by default) or --env (any gymnasium env) -------
+
+EnvOption = Annotated[str | None, typer.Option(
+    "--env", help="A gymnasium env instead of a Meta-World task: a registered id (Pendulum-v1) or an entry point "
+                  "(my_pkg.envs:ReachEnv).")]
+SuiteOption = Annotated[str | None, typer.Option(help="Env suite of --task: metaworld (default with --task), "
+                                                 "gymnasium (default with --env), or a registered one.")]
+EnvKwargsOption = Annotated[str | None, typer.Option(help=HELP["env_kwargs"] + ' E.g. \'{"g": 9.81}\'.')]
+SuccessKeyOption = Annotated[str | None, typer.Option(help=HELP["success_key"] + " Default: is_success.")]
+
+
+def resolve_env(task: str | None, env: str | None, suite: str | None, default_task: str | None = "drawer-open-v3"
+                ) -> tuple[str, str | None]:
+    """(suite, task) from --task / --env / --suite; --env means the gymnasium suite unless --suite says otherwise."""
+    if task is not None and env is not None:
+        raise ValueError(f"--task {task!r} and --env {env!r} both name the env; give one")
+    if env is not None:
+        return suite or "gymnasium", env
+    return suite or "metaworld", task if task is not None else default_task
+
+
+def parse_env_kwargs(text: str | None) -> dict[str, Any]:
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"--env-kwargs must be a JSON object such as '{{\"g\": 9.81}}'; got {text!r} ({error})") \
+            from None
+    if not isinstance(value, dict):
+        raise ValueError(f"--env-kwargs must be a JSON object such as '{{\"g\": 9.81}}'; got {text!r}")
+    return value
+
+
+def env_config(suite: str, task: str, env_kwargs: str | None, success_key: str | None, protocol: str | None = None,
+               **values: Any) -> TrainConfig:
+    """A config for the env options, on the suite's default protocol unless ``protocol`` is given."""
+    from koi_sb3.suites import get_suite
+
+    preset = protocol or get_suite(suite).protocols[0]
+    extra = {"success_key": success_key} if success_key else {}
+    return config_for_protocol(preset, suite=suite, task=task, env_kwargs=parse_env_kwargs(env_kwargs),
+                               **extra, **values)
+
+
+def path_part(task: str) -> str:
+    """A task name as one folder name (entry points and namespaced ids hold ':' and '/')."""
+    return task.replace("/", "-").replace(":", "-")
+
+
+# ---- commands ------------------------------------------------------------------------------------
+
 @app.command()
 @friendly_errors
 def collect(
-    task: Annotated[str, typer.Option(help="Meta-World task, e.g. drawer-open-v3.")] = "drawer-open-v3",
-    episodes: Annotated[int, typer.Option(help="Successful demos to record (demo k on task variation k).")] = 1,
+    task: Annotated[str | None, typer.Option(help="Meta-World task, e.g. drawer-open-v3 (its scripted expert).")]
+    = None,
+    env: EnvOption = None,
+    policy: Annotated[str | None, typer.Option(help="With --env: a saved SB3 model (PATH.zip, any algorithm) or a "
+                                               "scripted module:function (observation -> action).")] = None,
+    minari: Annotated[str | None, typer.Option(help="A local Minari dataset id (nothing is downloaded); with --env "
+                                               "its spaces are checked against the env's.")] = None,
+    episodes: Annotated[int, typer.Option(help="Demos to record (Meta-World: demo k on task variation k); with "
+                                          "--minari, the first N episodes (default: all).")] = 1,
+    all_episodes: Annotated[bool, typer.Option(help="Keep failed episodes too (success is known when the env sets "
+                                               "info[success_key]).")] = False,
     out: Annotated[Path, typer.Option(help="Folder for demos.npz.")] = Path("demos"),
+    suite: SuiteOption = None,
+    env_kwargs: EnvKwargsOption = None,
+    success_key: SuccessKeyOption = None,
+    max_episode_steps: Annotated[int | None, typer.Option(help="With --env: agent steps per episode (default: the "
+                                                          "env's own limit).")] = None,
+    frames: Annotated[bool, typer.Option(help="With --env --policy: store 84x84 renders (for --semantic vlm or "
+                                         "uvd on frames, and flow motion).")] = False,
     task_seed: Annotated[int, typer.Option(help=HELP["task_seed"])] = 0,
-    max_steps: Annotated[int, typer.Option(help="Step limit of an expert episode (cut at success + margin).")]
-    = 500,
-    success_margin: Annotated[int, typer.Option(help="Steps kept after the first success.")] = 10,
+    max_steps: Annotated[int, typer.Option(help="Step limit of a Meta-World expert episode (cut at success + "
+                                           "margin).")] = 500,
+    success_margin: Annotated[int, typer.Option(help="Steps kept after the first success (Meta-World).")] = 10,
     action_repeat: Annotated[int, typer.Option(help=HELP["action_repeat"] + " Use the training protocol's "
-                                               "(paper: 2, fixed-variation: 1).")] = 2,
+                                               "(paper: 2, fixed-variation: 1, native: 1).")] = 2,
+    dry_run: Annotated[bool, typer.Option(help="Say which suite, env and source would be used; record nothing.")]
+    = False,
 ) -> None:
-    """Record scripted-expert demos (with frames) into OUT/demos.npz."""
-    from koi_sb3.metaworld_env import check_task
-    from koi_sb3.pipeline import collect_demos
+    """Record demos into OUT/demos.npz: Meta-World's scripted expert, a policy on any env, or a Minari dataset."""
+    from koi_sb3.demos import save_demos
+    from koi_sb3.suites import get_suite
 
-    check_task(task)  # before the folder exists: a bad task leaves nothing behind
+    if minari is None and env is None and suite in (None, "metaworld") and (policy or frames):
+        raise ValueError("--policy and --frames record from a gymnasium env: give --env too")
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    suite_name, task_name = resolve_env(task, env, suite, None if minari else "drawer-open-v3")
+    if minari is not None:
+        source = f"Minari dataset {minari}"
+    elif policy is None and (suite_name == "metaworld" or get_suite(suite_name).has_expert):
+        source = "the suite's scripted expert"
+    elif policy is None:
+        raise ValueError(f"suite {suite_name} has no scripted expert: give --policy (PATH.zip or module:function) or "
+                         "--minari DATASET")
+    else:
+        source = f"policy {policy}"
+    values: dict[str, Any] = {"action_repeat": action_repeat, "task_seed": task_seed}
+    if max_episode_steps is not None:
+        values["max_episode_steps"] = max_episode_steps
+    config = None if task_name is None else env_config(suite_name, task_name, env_kwargs, success_key, **values)
+    if config is not None:
+        get_suite(config.suite).check_task(config.task)  # before the folder exists: bad input leaves nothing
+    if dry_run:
+        console.print_json(json.dumps({"suite": suite_name, "task": task_name, "source": source,
+                                       "episodes": episodes, "out": str(out / "demos.npz")}))
+        return
+    path = out / "demos.npz"
+    if minari is not None or policy is not None:  # every check (spaces, imports) runs before the folder exists
+        if minari is not None:
+            demos = _minari_demos(minari, episodes, config, all_episodes)
+        else:
+            assert config is not None and policy is not None
+            demos = _policy_demos(config, policy, episodes, all_episodes, frames)
+        _make_folder(out)
+        save_demos(path, demos)
+    else:  # the suite's expert writes the file itself
+        assert config is not None
+        _make_folder(out)
+        demos = (_metaworld_demos(config, episodes, path, max_steps, success_margin) if config.suite == "metaworld"
+                 else get_suite(config.suite).record_expert_demos(config, episodes, path))
+    console.print(f"wrote {len(demos)} demo(s) of {escape(task_name or str(minari))} "
+                  f"({', '.join(str(d.num_steps) for d in demos)} steps) to [bold]{escape(str(path))}[/bold]")
+
+
+def _make_folder(out: Path) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise OSError(f"cannot create the output folder {out}: {error.strerror}") from error
-    path = out / "demos.npz"
-    demos = collect_demos(task, episodes, path, task_seed=task_seed, max_steps=max_steps,
-                          success_margin=success_margin, action_repeat=action_repeat)
-    console.print(f"wrote {len(demos)} demo(s) of {task} ({', '.join(str(d.num_steps) for d in demos)} steps) "
-                  f"to [bold]{escape(str(path))}[/bold]")
+
+
+def _metaworld_demos(config: TrainConfig, episodes: int, path: Path, max_steps: int, success_margin: int) -> Any:
+    from koi_sb3.suites.metaworld import collect_expert_demos
+
+    return collect_expert_demos(config.task, episodes, path, task_seed=config.task_seed, max_steps=max_steps,
+                                success_margin=success_margin, action_repeat=config.action_repeat)
+
+
+def _policy_demos(config: TrainConfig, policy: str, episodes: int, all_episodes: bool, frames: bool) -> Any:
+    from koi_sb3.demo_sources import load_policy, record_policy_demos
+    from koi_sb3.pipeline import make_task_env
+
+    if frames:
+        config = replace(config, env_kwargs={**config.env_kwargs, "render_mode": "rgb_array"})
+    environment = make_task_env(config)
+    try:
+        act = load_policy(policy, environment)
+        recorded = record_policy_demos(environment, act, episodes, only_successful=not all_episodes,
+                                       seed=config.seed, frames=frames)
+    finally:
+        environment.close()
+    known = [s for s in recorded.successes if s is not None]
+    if known:
+        console.print(f"{sum(known)} of {len(recorded.successes)} episodes succeeded")
+    else:
+        console.print(escape(f"the env does not report success (info[{config.success_key!r}]): every episode was "
+                             "kept"))
+    return recorded.demos
+
+
+def _minari_demos(dataset: str, episodes: int | None, config: TrainConfig | None, all_episodes: bool) -> Any:
+    from koi_sb3.demo_sources import demos_from_minari
+    from koi_sb3.pipeline import make_task_env
+
+    environment = None if config is None else make_task_env(config)
+    try:
+        return demos_from_minari(dataset, episodes, env=environment, only_successful=not all_episodes).demos
+    finally:
+        if environment is not None:
+            environment.close()
 
 
 @app.command()
@@ -139,10 +318,15 @@ def collect(
 def keystates(
     demo: Annotated[Path, typer.Argument(help="Demo file (.npz) from `koi-sb3 collect`.")],
     semantic: Annotated[str, typer.Option(help="Semantic source: " + " | ".join(SEMANTIC_SOURCES))] = "info",
-    motion: Annotated[str, typer.Option(help="Motion source: flow | uniform | state | none.")] = "flow",
-    task: Annotated[str, typer.Option(help="Task name (picks the default info flags).")] = "drawer-open-v3",
+    motion: Annotated[str | None, typer.Option(help="Motion source: flow | uniform | state | none (default: flow, "
+                                               "state for a demo without frames).")] = None,
+    task: Annotated[str | None, typer.Option(help="Meta-World task (picks the default info flags).")] = None,
+    env: EnvOption = None,
+    suite: SuiteOption = None,
     indices: Annotated[str | None, typer.Option(help="0-based key states for --semantic manual, e.g. 40,96.")] = None,
-    flags: Annotated[str | None, typer.Option(help="Info flags for --semantic info, e.g. near_object,success.")]
+    flags: Annotated[str | None, typer.Option("--subgoal-keys", "--flags",
+                                              help="Info flags for --semantic info, e.g. near_object,success "
+                                                   "(default: the suite's for the task; is_success for --env).")]
     = None,
     every: Annotated[int, typer.Option(help="Spacing for --semantic uniform.")] = 10,
     marginal: Annotated[str, typer.Option(help=HELP["marginal"])] = "public-code",
@@ -157,12 +341,21 @@ def keystates(
     from koi_sb3.keystates import compute_key_states, key_states_path, save_key_states
     from koi_sb3.pipeline import make_semantic_source
     from koi_sb3.plots import plot_key_states
+    from koi_sb3.suites import get_suite
 
+    suite_name, task_name = resolve_env(task, env, suite)
+    assert task_name is not None
+    config = TrainConfig(suite=suite_name, task=task_name, semantic_flags=parse_names(flags),
+                         semantic=semantic, marginal=marginal, motion=motion)  # type: ignore[arg-type]
+    chosen_suite = get_suite(suite_name)
+    chosen_suite.check_task(task_name)
     demos = load_demos(demo)
     vlm = {"model": model, "base_url": base_url, "api_key": api_key, "subgoals": parse_subgoals(subgoals)}
-    source = make_semantic_source(semantic, task, indices=parse_ints(indices, "--indices"),
-                                  flags=parse_names(flags), every=every, vlm=vlm)
-    keys = [compute_key_states(d, source, motion, marginal) for d in demos]  # type: ignore[arg-type]
+    source = make_semantic_source(semantic, flags=chosen_suite.subgoal_flags(config),
+                                  indices=parse_ints(indices, "--indices"), every=every, vlm=vlm,
+                                  description=chosen_suite.task_description(task_name))
+    keys = [compute_key_states(d, source, motion or ("flow" if d.frames is not None else "state"),  # type: ignore[arg-type]
+                               config.marginal) for d in demos]
     json_path = key_states_path(demo)
     save_key_states(json_path, keys)
     stem = demo.with_name(demo.stem)
@@ -172,26 +365,32 @@ def keystates(
         plot_key_states(d, key, f"{stem}.keystates{suffix}.png", f"{stem}.marginal{suffix}.png")
         table.add_row(str(k), str(d.num_states), str(list(key.semantic)), str(list(key.motion)))
     console.print(table)
-    console.print(f"saved [bold]{escape(str(json_path))}[/bold], contact sheet {stem}.keystates.png, "
-                  f"marginal {stem}.marginal.png")
+    console.print(f"saved [bold]{escape(str(json_path))}[/bold], contact sheet {escape(str(stem))}.keystates.png, "
+                  f"marginal {escape(str(stem))}.marginal.png")
 
 
 @app.command()
 @friendly_errors
 def train(
     task: Annotated[str | None, typer.Option(help=HELP["task"] + " Default: drawer-open-v3.")] = None,
+    env: EnvOption = None,
+    suite: SuiteOption = None,
+    env_kwargs: EnvKwargsOption = None,
+    success_key: SuccessKeyOption = None,
     method: Annotated[str | None, typer.Option(help=" | ".join(METHODS) + ". Default: koi.")] = None,
     steps: Annotated[int | None, typer.Option(help=HELP["steps"] + " Default: 20000; with --resume, the run's "
                                               "new budget.")] = None,
     seed: Annotated[int, typer.Option(help=HELP["seed"])] = 0,
-    protocol: Annotated[str, typer.Option(help="paper (random task variation at every reset, action repeat 2, "
-                                          "50 evaluation episodes) | fixed-variation (the demo's variation)")]
-    = "paper",
+    protocol: Annotated[str | None, typer.Option(help="paper (Meta-World's default: random task variation at every "
+                                                 "reset, action repeat 2, 50 evaluation episodes) | fixed-variation "
+                                                 "(the demo's variation) | native (--env's default: the env as it "
+                                                 "comes)")] = None,
     out: Annotated[Path | None, typer.Option(help="Run directory (default runs/TASK/METHOD/seedS).")] = None,
-    demos: Annotated[Path | None, typer.Option(help=HELP["demos"])] = None,
+    demos: Annotated[Path | None, typer.Option(help=HELP["demos"] + " Needed with --env (`koi-sb3 collect`).")]
+    = None,
     semantic: Annotated[str, typer.Option(help=HELP["semantic"])] = "info",
     indices: Annotated[str | None, typer.Option(help=HELP["semantic_indices"])] = None,
-    flags: Annotated[str | None, typer.Option(help=HELP["semantic_flags"])] = None,
+    flags: Annotated[str | None, typer.Option("--subgoal-keys", "--flags", help=HELP["semantic_flags"])] = None,
     motion: Annotated[str | None, typer.Option(help=HELP["motion"])] = None,
     marginal: Annotated[str, typer.Option(help=HELP["marginal"])] = "public-code",
     model: Annotated[str | None, typer.Option(help=HELP["vlm_model"])] = None,
@@ -206,7 +405,8 @@ def train(
     = False,
     setting: Annotated[list[str] | None, typer.Option("--set", help="KEY=VALUE for any other config field "
                                                       "(see `--dry-run` for all of them).")] = None,
-    dry_run: Annotated[bool, typer.Option(help="Print the resolved config as JSON and exit.")] = False,
+    dry_run: Annotated[bool, typer.Option(help="Print the resolved config (suite included) as JSON and exit.")]
+    = False,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
     keep_buffer: Annotated[bool, typer.Option(help="Keep the replay buffer (about 100 MB) once the run has "
                                               "finished; it is deleted otherwise.")] = False,
@@ -214,16 +414,19 @@ def train(
     """Collect (or load) demos, compute key states, BC-pretrain, fine-tune with KOIDDPG, evaluate, plot."""
     from koi_sb3_cli.progress import TrainingProgress
 
-    from koi_sb3.pipeline import load_run_config, resolved_config_json
     from koi_sb3.pipeline import train as run_training
+    from koi_sb3.run_dir import load_run_config, resolved_config_json
+    from koi_sb3.suites import get_suite
 
-    if protocol not in PROTOCOLS:
+    if protocol is not None and protocol not in PROTOCOLS:
         raise ValueError(f"unknown --protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+    suite_name, task_name = resolve_env(task, env, suite)
+    assert task_name is not None
     given = {"bc_steps": bc_steps, "bc_weight_mode": bc_weight_mode, "eval_every": eval_every,
              "eval_episodes": eval_episodes}
-    config = config_for_protocol(
-        protocol, task=task or "drawer-open-v3", method=method or "koi", steps=20_000 if steps is None else steps,
-        seed=seed, demos=str(demos) if demos else None,
+    config = env_config(
+        suite_name, task_name, env_kwargs, success_key, protocol, method=method or "koi",
+        steps=20_000 if steps is None else steps, seed=seed, demos=str(demos) if demos else None,
         semantic=semantic, semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags),
         motion=motion, marginal=marginal, vlm_model=model, vlm_base_url=base_url,
         vlm_subgoals=parse_subgoals(subgoals), net_arch=(1024, 1024) if paper_network else (256, 256),
@@ -232,10 +435,10 @@ def train(
     overrides = dict(parse_setting(s) for s in setting or [])
     if overrides:
         config = replace(config, **overrides)
-    run_dir = out or Path("runs") / config.task / config.method / f"seed{config.seed}"
+    run_dir = out or Path("runs") / path_part(config.task) / config.method / f"seed{config.seed}"
     if resume:
         stored = load_run_config(run_dir)
-        for name, given_value in (("task", task), ("method", method)):
+        for name, given_value in (("task", task or env), ("method", method)):
             if given_value is not None and given_value != getattr(stored, name):
                 raise ValueError(f"--resume continues {run_dir}, a {name} {getattr(stored, name)!r} run; "
                                  f"--{name} {given_value!r} conflicts (use another --out for a new run)")
@@ -243,14 +446,12 @@ def train(
             raise ValueError("--resume takes its settings from the run's config.json; --set cannot change them "
                              "(only --steps extends the budget)")
         config = stored if steps is None else replace(stored, steps=steps)
+    get_suite(config.suite).check(config)
     if dry_run:
         semantic_source, motion_source = config.key_state_recipe()
         console.print_json(resolved_config_json(config, out=str(run_dir), resolved_semantic=semantic_source,
                                                 resolved_motion=motion_source))
         return
-    from koi_sb3.metaworld_env import check_task
-
-    check_task(config.task)
     if config.method != "bc" and not resume and config.steps <= config.learning_starts:
         errors.print(f"[yellow]warning:[/yellow] --steps {config.steps} is not above learning_starts "
                      f"{config.learning_starts}: the run makes no update (lower it with --set learning_starts=N)")
@@ -270,7 +471,8 @@ def train(
                       f"  koi-sb3 train --out {escape(str(run_dir))} --resume")
         raise typer.Exit(130)
     final = result.final_evaluation
-    console.print(f"final success rate: [bold]{final.success_rate:.0%}[/bold]" if final else "no evaluation")
+    console.print(f"final success rate: [bold]{final.success_rate:.0%}[/bold], mean return {final.mean_return:.1f}"
+                  if final else "no evaluation")
     console.print(f"results in [bold]{escape(str(run_dir))}[/bold]: config.json, evaluations.csv, logs/, "
                   f"final_model.zip, learning_curve.png")
 
@@ -281,14 +483,19 @@ def evaluate(
     model: Annotated[Path, typer.Argument(help="A model .zip (final_model.zip or a checkpoint) in a run directory.")],
     episodes: Annotated[int, typer.Option(help="Evaluation episodes.")] = 50,
     task: Annotated[str | None, typer.Option(help="Task (default: the run's config.json).")] = None,
+    env: EnvOption = None,
+    suite: SuiteOption = None,
+    env_kwargs: EnvKwargsOption = None,
     save_rollout: Annotated[Path | None, typer.Option(help="Also save the first episode as a demo-format .npz "
                                                       "(for `koi-sb3 reward`).")] = None,
 ) -> None:
     """Success rate and return of a trained model, as a table."""
     from koi_sb3.algorithm import KOIDDPG
-    from koi_sb3.config import TrainConfig
     from koi_sb3.demos import save_demos
-    from koi_sb3.pipeline import evaluate_success, load_run_config, make_task_env, record_rollout
+    from koi_sb3.evaluation import evaluate_success, record_rollout
+    from koi_sb3.pipeline import make_task_env
+    from koi_sb3.run_dir import load_run_config
+    from koi_sb3.suites import get_suite
 
     if not model.is_file():
         raise FileNotFoundError(f"model file {model} does not exist")
@@ -296,15 +503,20 @@ def evaluate(
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     run_dir = model.parent.parent if model.parent.name == "checkpoints" else model.parent
     config = load_run_config(run_dir) if (run_dir / "config.json").is_file() else TrainConfig()
-    config = replace(config, task=task) if task else config
-    env = make_task_env(config, evaluation=True)
+    if task or env:
+        suite_name, task_name = resolve_env(task, env, suite)
+        config = replace(config, suite=suite_name, task=task_name)  # type: ignore[arg-type]
+    if env_kwargs is not None:
+        config = replace(config, env_kwargs=parse_env_kwargs(env_kwargs))
+    get_suite(config.suite).check_task(config.task)
+    environment = make_task_env(config, evaluation=True)
     agent = KOIDDPG.load(model, env=None)
-    result = evaluate_success(agent, env, episodes)
+    result = evaluate_success(agent, environment, episodes)
     table = Table("task", "episodes", "success rate", "mean return")
-    table.add_row(config.task, str(episodes), f"{result.success_rate:.0%}", f"{result.mean_return:.1f}")
+    table.add_row(escape(config.task), str(episodes), f"{result.success_rate:.0%}", f"{result.mean_return:.1f}")
     console.print(table)
     if save_rollout is not None:
-        episode, _, _ = record_rollout(agent, env)
+        episode, _, _ = record_rollout(agent, environment)
         save_demos(save_rollout, [episode])
         console.print(f"saved a rollout to {escape(str(save_rollout))}")
 
@@ -315,15 +527,26 @@ def plot(
     run_dirs: Annotated[list[Path], typer.Argument(help="Run directories (any tasks, methods, seeds).")],
     out: Annotated[Path, typer.Option(help="PNG to write; the data goes beside it as .csv.")]
     = Path("learning_curves.png"),
+    task: Annotated[str | None, typer.Option(help="Plot only the runs of this task.")] = None,
+    env: Annotated[str | None, typer.Option("--env", help="Plot only the runs of this gymnasium env.")] = None,
 ) -> None:
     """Learning curves: success rate against env steps, mean +- 1 std over seeds, one line per method."""
     from koi_sb3.plots import plot_learning_curves
+    from koi_sb3.run_dir import load_run_config
 
+    if task is not None and env is not None:
+        raise ValueError(f"--task {task!r} and --env {env!r} both name the env; give one")
+    wanted = task or env
+    if wanted is not None:
+        run_dirs = [run for run in run_dirs if load_run_config(run).task == wanted]
+        if not run_dirs:
+            raise ValueError(f"none of the run directories is a run of {wanted!r}")
     rows = plot_learning_curves(run_dirs, out, out.with_suffix(".csv"))
     table = Table("task", "method", "seeds", "last step", "final success (mean +- std)")
     for key in sorted({(r["task"], r["method"]) for r in rows}):
         last = [r for r in rows if (r["task"], r["method"]) == key][-1]
-        table.add_row(key[0], key[1], str(last["seeds"]), str(last["step"]), f"{last['mean']:.2f} +- {last['std']:.2f}")
+        table.add_row(escape(key[0]), key[1], str(last["seeds"]), str(last["step"]),
+                      f"{last['mean']:.2f} +- {last['std']:.2f}")
     console.print(table)
     console.print(f"wrote [bold]{escape(str(out))}[/bold] and {escape(str(out.with_suffix('.csv')))}")
 
@@ -365,28 +588,41 @@ def reward(
     keystates_file: Annotated[Path | None, typer.Option("--keystates", help="Key-state JSON (default: beside DEMO).")]
     = None,
     out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("ot_rewards.png"),
-    raw_features: Annotated[bool, typer.Option(help="Compare raw observations instead of standardized ones.")]
-    = False,
+    task: Annotated[str | None, typer.Option(help="Meta-World task: compare with its training features (relative "
+                                             "positions). Default: z-scored observations.")] = None,
+    env: Annotated[str | None, typer.Option("--env", help="A gymnasium env: compare with its training features "
+                                            "(z-scored observations).")] = None,
+    raw_features: Annotated[bool, typer.Option(help="Compare raw observations instead.")] = False,
 ) -> None:
     """The OT plan as a heatmap and the per-step rewards of ROLLOUT, KOI beside ROT."""
     from koi_sb3.demos import load_demos
     from koi_sb3.features import Standardizer
     from koi_sb3.keystates import key_states_path, load_key_states
     from koi_sb3.plots import plot_reward_comparison
+    from koi_sb3.suites import get_suite
 
     if not rollout.is_file():
         raise FileNotFoundError(f"rollout file {rollout} does not exist (save one with `koi-sb3 evaluate MODEL "
                                 f"--save-rollout {rollout}`)")
     demos, rollouts = load_demos(demo), load_demos(rollout)
     keys = load_key_states(keystates_file or key_states_path(demo), demos)
-    featurizer = None if raw_features else Standardizer.fit([d.observations for d in demos])
+    featurizer: Any = None
+    if task is not None or env is not None:
+        suite_name, task_name = resolve_env(task, env, None)
+        assert task_name is not None
+        config = env_config(suite_name, task_name, None, None,
+                            **({"features": "raw"} if raw_features else {}))
+        chosen = get_suite(suite_name)
+        chosen.check_task(task_name)
+        featurizer = chosen.featurizer(config, demos)
+    elif not raw_features:
+        featurizer = Standardizer.fit([d.observations for d in demos])
     results = plot_reward_comparison(demos[0], rollouts[0], keys[0].weights, out, featurizer)
     table = Table("marginal", "summed reward", "total cost")
     for name, result in results.items():
         table.add_row(name, f"{result.rewards.sum():.4f}", f"{result.total_cost:.4f}")
     console.print(table)
     console.print(f"wrote [bold]{escape(str(out))}[/bold]")
-
 
 
 @app.command()

@@ -1,18 +1,40 @@
 """koi-sb3: KOI (hybrid key-state guided online imitation, CoRL 2024) for Stable-Baselines3.
 
 Layers, each adding one dependency: ``rewards`` and ``keystates`` (numpy, POT,
-OpenCV), ``wrapper`` (gymnasium), ``algorithm`` (SB3, torch), and the CLI.
+OpenCV), ``wrapper`` (gymnasium), ``algorithm`` and ``buffers`` (SB3, torch), the
+env ``suites``, and the CLI. The names below load their layer on first use, so
+``import koi_sb3.rewards`` does not import SB3.
+
+Example:
+    >>> import sys, koi_sb3
+    >>> "stable_baselines3" in sys.modules or koi_sb3.KOIDDPG.__name__ == "KOIDDPG"
+    True
 """
 
-from koi_sb3.algorithm import KOIDDPG
-from koi_sb3.buffers import EpisodeRewardReplayBuffer
-from koi_sb3.demos import Demonstration, load_demos, save_demos
-from koi_sb3.features import Standardizer
-from koi_sb3.keystates import KeyStates, compute_key_states, koi_weights
-from koi_sb3.rewards import OTRewarder, RewardScaler, best_demo_rewards, ot_rewards
-from koi_sb3.wrapper import KOIRewardWrapper
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+# Public name -> the module that defines it.
+_EXPORTS = {
+    "KOIDDPG": "koi_sb3.algorithm",
+    "EpisodeRewardReplayBuffer": "koi_sb3.buffers",
+    "Demonstration": "koi_sb3.demos",
+    "load_demos": "koi_sb3.demos",
+    "save_demos": "koi_sb3.demos",
+    "Standardizer": "koi_sb3.features",
+    "KeyStates": "koi_sb3.keystates",
+    "compute_key_states": "koi_sb3.keystates",
+    "koi_weights": "koi_sb3.keystates",
+    "OTRewarder": "koi_sb3.rewards",
+    "RewardScaler": "koi_sb3.rewards",
+    "best_demo_rewards": "koi_sb3.rewards",
+    "ot_rewards": "koi_sb3.rewards",
+    "KOIRewardWrapper": "koi_sb3.wrapper",
+}
 
 __all__ = [
     "KOIDDPG",
@@ -31,3 +53,24 @@ __all__ = [
     "ot_rewards",
     "save_demos",
 ]
+
+if TYPE_CHECKING:
+    from koi_sb3.algorithm import KOIDDPG
+    from koi_sb3.buffers import EpisodeRewardReplayBuffer
+    from koi_sb3.demos import Demonstration, load_demos, save_demos
+    from koi_sb3.features import Standardizer
+    from koi_sb3.keystates import KeyStates, compute_key_states, koi_weights
+    from koi_sb3.rewards import OTRewarder, RewardScaler, best_demo_rewards, ot_rewards
+    from koi_sb3.wrapper import KOIRewardWrapper
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'koi_sb3' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value  # the next lookup is a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

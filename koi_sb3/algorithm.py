@@ -31,7 +31,7 @@ import copy
 import functools
 from collections import deque
 from collections.abc import Sequence
-from typing import Any, Literal, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
@@ -43,14 +43,22 @@ from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
 from koi_sb3.buffers import EpisodeRewardReplayBuffer
+from koi_sb3.choices import (
+    BC_LOSS_FORMS,
+    BC_WEIGHT_MODES,
+    PRECISIONS,
+    BCLossForm,
+    BCWeightMode,
+    Precision,
+    check_choice,
+)
 from koi_sb3.demos import Demonstration
+from koi_sb3.episode_rewards import REWARD_INFO_KEY, EpisodeRewards
 from koi_sb3.networks import KOIPolicy
-from koi_sb3.precision import PRECISIONS, Precision, autocast, resolve_precision
+from koi_sb3.precision import autocast, resolve_precision
 
 __all__ = ["BC_WEIGHT_MODES", "KOIDDPG", "concatenate_samples", "discounted_returns", "straight_through_clamp"]
 
-BCWeightMode = Literal["qfilter", "constant", "linear", "off"]
-BC_WEIGHT_MODES: tuple[str, ...] = ("qfilter", "constant", "linear", "off")
 SelfKOIDDPG = TypeVar("SelfKOIDDPG", bound="KOIDDPG")
 
 
@@ -141,7 +149,7 @@ class KOIDDPG(DDPG):
         success_bonus: added to each step's reward in a successful episode.
         reward_info_key: the info key with the episode's rewards (see the buffer); None
             lets the learner write rewards itself.
-        n_steps: n-step returns (3); kept by the replay buffer (``model.replay_buffer.n_steps``).
+        n_steps: n-step returns (3); ``model.n_steps``, computed by the replay buffer.
         Other arguments: as in SB3's DDPG, with the paper's defaults (lr 1e-4, buffer
         150000, batch 256, tau 0.01, gamma 0.99, an update every 2 env steps).
         ``policy_kwargs`` defaults to two 256-unit layers (about 5x faster on a CPU than
@@ -162,7 +170,7 @@ class KOIDDPG(DDPG):
         bc_alpha: float = 0.03,
         bc_constant: float = 0.9,
         bc_linear_schedule: tuple[float, float, int] = (1.0, 0.1, 20_000),
-        bc_loss_form: Literal["gaussian-nll", "norm"] = "gaussian-nll",
+        bc_loss_form: BCLossForm = "gaussian-nll",
         exploration_std: float = 0.1,
         actor_noise_std: float | None = None,
         random_warmup: bool = False,
@@ -175,7 +183,7 @@ class KOIDDPG(DDPG):
         bc_proposals: bool = False,
         precision: Precision = "fp32",
         success_bonus: float = 0.0,
-        reward_info_key: str | None = "koi",
+        reward_info_key: str | None = REWARD_INFO_KEY,
         learning_rate: float | Schedule = 1e-4,
         buffer_size: int = 150_000,
         learning_starts: int = 1000,
@@ -193,14 +201,12 @@ class KOIDDPG(DDPG):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if bc_weight_mode not in BC_WEIGHT_MODES:
-            raise ValueError(f"unknown bc_weight_mode {bc_weight_mode!r}; choose one of {list(BC_WEIGHT_MODES)}")
+        check_choice("bc_weight_mode", bc_weight_mode, BC_WEIGHT_MODES)
         if bc_alpha < 0:
             raise ValueError(f"`bc_alpha` must be >= 0, got {bc_alpha}")
         if not 0.0 <= bc_constant <= 1.0:
             raise ValueError(f"`bc_constant` must be in [0, 1], got {bc_constant}")
-        if bc_loss_form not in ("gaussian-nll", "norm"):
-            raise ValueError(f"`bc_loss_form` must be 'gaussian-nll' or 'norm', got {bc_loss_form!r}")
+        check_choice("bc_loss_form", bc_loss_form, BC_LOSS_FORMS)
         if critic_warmup_steps < 0:
             raise ValueError(f"`critic_warmup_steps` must be >= 0, got {critic_warmup_steps}")
         if exploration_std < 0:
@@ -210,8 +216,7 @@ class KOIDDPG(DDPG):
                              f"{target_policy_noise} and {target_noise_clip}")
         if not 0.0 <= demo_batch_fraction < 1.0:
             raise ValueError(f"`demo_batch_fraction` must be in [0, 1), got {demo_batch_fraction}")
-        if precision not in PRECISIONS:
-            raise ValueError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
+        check_choice("precision", precision, PRECISIONS)
         if diagnostics_every < 0:
             raise ValueError(f"`diagnostics_every` must be >= 0, got {diagnostics_every}")
         policy_kwargs = {"net_arch": [256, 256], "n_critics": 2, **(policy_kwargs or {})}
@@ -261,7 +266,12 @@ class KOIDDPG(DDPG):
             raise ValueError("KOIDDPG cannot learn from VecNormalize(norm_reward=True): the OT rewards arrive at "
                              "the episode's end, after VecNormalize has seen only 0 placeholders; use "
                              "VecNormalize(env, norm_reward=False) (observation normalisation works)")
+        # The n-step returns are the episode-reward buffer's (replay_buffer_kwargs); SB3 reads a model's
+        # n_steps > 1 in _setup_model as a request for its own n-step buffer, so it sees 1 there.
+        n_steps = self.replay_buffer_kwargs["n_steps"]
+        self.n_steps = 1
         super()._setup_model()
+        self.n_steps = n_steps
         self.resolved_precision = resolve_precision(self.precision, self.device)
         if not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"KOIDDPG needs a Box action space, got {self.action_space}")
@@ -682,7 +692,7 @@ class KOIDDPG(DDPG):
         assert env is not None
         rewards_per_demo = env.env_method("demo_rewards", indices=[0])[0]
         bonus = self.replay_buffer_kwargs.get("success_bonus", 0.0)  # demos are successful episodes
-        n, gamma = self.replay_buffer_kwargs["n_steps"], self.gamma
+        n, gamma = self.n_steps, self.gamma
         observations, next_observations, returns, discounts = [], [], [], []
         start = 0
         demo_obs = self.demo_states.cpu().numpy()
@@ -763,8 +773,9 @@ class KOIDDPG(DDPG):
         key = self.replay_buffer_kwargs.get("info_key")
         for index, info in enumerate(infos):
             if key and (dones is None or dones[index]) and key in info:
-                self.ot_episode_rewards.append(float(np.sum(info[key]["rewards"])))
-                self.chosen_demos.append(int(info[key].get("demo_index", 0)))
+                payload: EpisodeRewards = info[key]
+                self.ot_episode_rewards.append(float(np.sum(payload["rewards"])))
+                self.chosen_demos.append(int(payload.get("demo_index", 0)))
 
     def dump_logs(self) -> None:
         if self.ot_episode_rewards:

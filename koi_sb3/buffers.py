@@ -36,6 +36,8 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
+from koi_sb3.episode_rewards import REWARD_INFO_KEY, EpisodeRewards
+
 __all__ = ["EpisodeRewardReplayBuffer", "FinishedEpisode"]
 
 
@@ -62,8 +64,8 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         handle_timeout_termination: as in SB3's ``ReplayBuffer``.
         n_steps: n-step returns (1 gives one-step TD targets).
         gamma: discount for the n-step sum.
-        info_key: the final step's info key with ``{"rewards": (T,)}``
-            (:class:`koi_sb3.KOIRewardWrapper` writes ``"koi"``). When it also holds
+        info_key: the final step's info key with an :class:`koi_sb3.episode_rewards.EpisodeRewards`
+            (:class:`koi_sb3.KOIRewardWrapper` writes ``REWARD_INFO_KEY``). When it also holds
             ``raw_rewards`` and ``scale`` (the wrapper's do), the buffer keeps the first
             episode's scale as the run's (``reward_scale``) and writes ``raw_rewards * reward_scale``
             for every env. None: rewards
@@ -87,7 +89,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         handle_timeout_termination: bool = True,
         n_steps: int = 3,
         gamma: float = 0.99,
-        info_key: str | None = "koi",
+        info_key: str | None = REWARD_INFO_KEY,
         success_bonus: float = 0.0,
     ) -> None:
         if optimize_memory_usage:
@@ -160,7 +162,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
                 f"an episode ended without info[{self.info_key!r}]: wrap the env in KOIRewardWrapper "
                 "(or create the buffer with info_key=None and write rewards from the learner)"
             )
-        payload = info[self.info_key]
+        payload: EpisodeRewards = info[self.info_key]
         rewards = np.asarray(payload["rewards"])
         if "raw_rewards" in payload and "scale" in payload:
             # One scale per run: the first episode's, whichever env ran it (each env's wrapper would

@@ -13,16 +13,34 @@ from __future__ import annotations
 import json
 import types
 import typing
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-__all__ = ["METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TASK_FLAGS", "TrainConfig", "checked_field_value",
+from koi_sb3.choices import (
+    BC_LOSS_FORMS,
+    BC_WEIGHT_MODES,
+    FEATURES,
+    MARGINAL_PRESETS,
+    MOTION_SOURCES,
+    OBSERVATION_MODES,
+    PRECISIONS,
+    SEMANTIC_SOURCES,
+    BCLossForm,
+    BCWeightMode,
+    Features,
+    MarginalPreset,
+    MotionSource,
+    ObservationMode,
+    Precision,
+    SemanticSourceName,
+    check_choice,
+)
+
+__all__ = ["METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TrainConfig", "checked_field_value",
            "config_for_protocol", "config_from_json"]
 
-SEMANTIC_SOURCES: tuple[str, ...] = ("info", "manual", "uniform", "uvd", "vlm")
-
 # Method -> (semantic source, motion source). "task" means the configured semantic source.
-METHODS: dict[str, tuple[str | None, str]] = {
+METHODS: dict[str, tuple[str | None, MotionSource]] = {
     "koi": ("task", "flow"),
     "rot": (None, "none"),
     "bc": (None, "none"),
@@ -31,28 +49,20 @@ METHODS: dict[str, tuple[str | None, str]] = {
     "koi-no-both": ("uniform", "none"),
 }
 
-# Simulator signals that mark subgoals of the paper's tasks for the offline "info" source.
-# (`grasp_success` is already true at the first step of most tasks, so it only marks bin-picking.)
-TASK_FLAGS: dict[str, tuple[str, ...]] = {
-    "bin-picking-v3": ("near_object", "grasp_success", "success"),
-    "button-press-topdown-v3": ("near_object", "success"),
-    "door-open-v3": ("success",),
-    "door-unlock-v3": ("near_object", "success"),
-    "drawer-close-v3": ("success",),
-    "drawer-open-v3": ("near_object", "success"),
-}
-
-
 # Evaluation protocols. "paper": the public KOI code's Meta-World setting (a random task
 # variation at every reset, action repeat 2, 6,000 seed steps, 50 evaluation episodes every
 # 10,000 frames, BC trained for the paper's 50,000 steps). "fixed-variation": train and
 # evaluate on the demo's own variation with no action repeat (this project's first setting:
-# one deterministic evaluation episode is all there is to see).
+# one deterministic evaluation episode is all there is to see). "native": any other suite's env
+# as it comes (its own episode limit, no action repeat), z-scored OT features, 10 evaluation episodes.
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
               "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter"},
     "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "learning_starts": 1000,
                         "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1, "bc_weight_mode": "linear"},
+    "native": {"task_variation": None, "action_repeat": 1, "max_episode_steps": None, "learning_starts": 1000,
+               "bc_steps": 10_000, "eval_every": 5000, "eval_episodes": 10, "bc_weight_mode": "qfilter",
+               "features": "standardized"},
 }
 
 
@@ -60,8 +70,18 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
 class TrainConfig:
     """Everything `koi-sb3 train` needs; saved as config.json in the run directory."""
 
+    suite: str = "metaworld"
+    """Where the env comes from: metaworld | gymnasium (any registered id or module:Attr entry point) | a suite
+    registered under the koi_sb3.suites entry point group (koi_sb3.suites)."""
     task: str = "drawer-open-v3"
-    """Meta-World v3 task name."""
+    """The suite's task: a Meta-World v3 task name, or for suite=gymnasium an env id (Pendulum-v1) or an entry
+    point (my_pkg.envs:ReachEnv)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of the env's constructor (suite=gymnasium; JSON values)."""
+    success_key: str = "is_success"
+    """The info key that says an episode succeeded (read at its last step; suite=gymnasium)."""
+    obs: ObservationMode = "state"
+    """Observation mode: state (the env's own observation vector)."""
     method: str = "koi"
     """koi | rot (uniform marginal) | bc (no fine-tuning) | koi-no-mcm | koi-no-sdm | koi-no-both."""
     steps: int = 20_000
@@ -71,23 +91,24 @@ class TrainConfig:
     task_seed: int = 0
     """Seed of the Meta-World task variations (object and goal positions)."""
     protocol: str = "paper"
-    """The preset the run's protocol fields came from: paper | fixed-variation (see PROTOCOLS)."""
+    """The preset the run's protocol fields came from: paper | fixed-variation (Meta-World) | native (see
+    PROTOCOLS)."""
     task_variation: int | None = None
     """Variation to train and evaluate on (the demo's is 0); None samples one at every reset (the paper)."""
     action_repeat: int = 2
     """Simulator steps per agent action (the public code's 2); demos are recorded with it."""
-    max_episode_steps: int = 150
-    """Agent steps per episode (the public KOI code's 150)."""
+    max_episode_steps: int | None = 150
+    """Agent steps per episode (the public KOI code's 150); None keeps the env's own limit (suite=gymnasium)."""
     demos: str | None = None
     """Demo file (.npz); collected from the scripted expert into the run directory when None."""
     num_demos: int = 1
     """Demonstrations to collect when `demos` is None (the paper: 1)."""
-    semantic: str = "info"
+    semantic: SemanticSourceName = "info"
     """Semantic key-state source for koi / koi-no-mcm: info | manual | uniform | uvd | vlm."""
     semantic_indices: tuple[int, ...] = ()
     """0-based key states for semantic=manual (the last one is the goal)."""
     semantic_flags: tuple[str, ...] = ()
-    """Info flags for semantic=info; the task's preset (TASK_FLAGS) when empty."""
+    """Info flags for semantic=info; when empty, the suite's for the task (Meta-World's presets; success_key)."""
     semantic_every: int = 10
     """Spacing of uniform key states (the ablations' 10)."""
     vlm_model: str | None = None
@@ -98,11 +119,11 @@ class TrainConfig:
     """Subgoals for semantic=vlm (skips the decomposition stage); asked from the model when empty."""
     vlm_cache_dir: str | None = None
     """Cache of VLM requests and answers; ~/.cache/koi-sb3/vlm when None."""
-    motion: str | None = None
+    motion: MotionSource | None = None
     """Override of the method's motion source: flow | uniform | state | none."""
-    marginal: str = "public-code"
+    marginal: MarginalPreset = "public-code"
     """Marginal preset: public-code (variances, uniform floor) or paper (std devs, no floor)."""
-    features: str = "relative"
+    features: Features = "relative"
     """OT features: relative (Meta-World positions relative to the object and goal, z-scored on the demos: see
     koi_sb3.features.RelativeMetaWorldFeatures) | standardized (the 39 values z-scored) | raw observations."""
     feature_min_std: float = 0.05
@@ -115,7 +136,7 @@ class TrainConfig:
     """Batch size of BC pretraining."""
     bc_learning_rate: float = 1e-4
     """Learning rate of BC pretraining."""
-    bc_weight_mode: str = "qfilter"
+    bc_weight_mode: BCWeightMode = "qfilter"
     """lam of the BC regulariser: qfilter (the paper, public code) | linear (linear(1, 0.1, 20000)) | constant | off."""
     bc_alpha: float = 0.03
     """Weight alpha of the BC regulariser."""
@@ -162,9 +183,9 @@ class TrainConfig:
     """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0
     """Env steps after learning_starts with critic-only updates (not in the paper)."""
-    bc_loss_form: str = "gaussian-nll"
+    bc_loss_form: BCLossForm = "gaussian-nll"
     """BC term: gaussian-nll (public code) or norm (the paper's ||a_d - pi(s_d)||)."""
-    precision: str = "fp32"
+    precision: Precision = "fp32"
     """fp32 | bf16 (autocast of the networks' forward passes in updates; fp32 weights and losses) | auto (bf16 only
     where the device has native bf16); config.json's resolved_precision says which one ran."""
     device: str = "auto"
@@ -181,41 +202,41 @@ class TrainConfig:
     """Keep checkpoints/latest_replay_buffer.pkl once the run has finished (it is deleted otherwise)."""
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
-        if self.semantic not in SEMANTIC_SOURCES:
-            raise ValueError(f"unknown semantic source {self.semantic!r}; choose one of {', '.join(SEMANTIC_SOURCES)}")
-        if self.motion is not None and self.motion not in ("flow", "uniform", "state", "none"):
-            raise ValueError(f"unknown motion source {self.motion!r}; choose flow, uniform, state or none")
-        if self.features not in ("standardized", "raw", "relative"):
-            raise ValueError(f"unknown features {self.features!r}; choose standardized, raw or relative")
-        if self.protocol not in PROTOCOLS:
-            raise ValueError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
-        if self.net not in ("sb3", "public-code"):
-            raise ValueError(f"unknown net {self.net!r}; choose sb3 or public-code")
+        check_choice("method", self.method, tuple(METHODS))
+        check_choice("semantic source", self.semantic, SEMANTIC_SOURCES)
+        if self.motion is not None:
+            check_choice("motion source", self.motion, MOTION_SOURCES)
+        check_choice("features", self.features, FEATURES)
+        check_choice("protocol", self.protocol, tuple(PROTOCOLS))
+        check_choice("net", self.net, ("sb3", "public-code"))
+        check_choice("obs", self.obs, OBSERVATION_MODES)
+        check_choice("bc_weight_mode", self.bc_weight_mode, BC_WEIGHT_MODES)
+        check_choice("bc_loss_form", self.bc_loss_form, BC_LOSS_FORMS)
+        check_choice("precision", self.precision, PRECISIONS)
+        check_choice("marginal preset", self.marginal, MARGINAL_PRESETS)
         if self.task_variation is not None and not 0 <= self.task_variation < 50:
             raise ValueError(f"`task_variation` must be in [0, 49] or null, got {self.task_variation}")
-        if self.bc_weight_mode not in ("qfilter", "constant", "linear", "off"):
-            raise ValueError(f"unknown bc_weight_mode {self.bc_weight_mode!r}; choose qfilter, constant, linear or off")
-        if self.bc_loss_form not in ("gaussian-nll", "norm"):
-            raise ValueError(f"unknown bc_loss_form {self.bc_loss_form!r}; choose gaussian-nll or norm")
-        if self.precision not in ("fp32", "bf16", "auto"):
-            raise ValueError(f"unknown precision {self.precision!r}; choose fp32, bf16 or auto")
-        if self.marginal not in ("public-code", "paper"):
-            raise ValueError(f"unknown marginal preset {self.marginal!r}; choose public-code or paper")
+        if not isinstance(self.env_kwargs, dict):
+            raise ValueError(f"`env_kwargs` must be a JSON object of keyword arguments, got {self.env_kwargs!r}")
+        try:
+            json.dumps(self.env_kwargs)
+        except TypeError as error:
+            raise ValueError(f"`env_kwargs` must hold JSON values (it is saved in config.json): {error}") from None
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"`max_episode_steps` must be >= 1 or null, got {self.max_episode_steps}")
         if self.semantic == "vlm" and not self.vlm_model and self.method in ("koi", "koi-no-mcm"):
-            raise ValueError("semantic=vlm needs a model: set vlm_model (--model) and, for a local server, "
-                             "vlm_base_url (--base-url); the API key comes from OPENAI_API_KEY")
+            raise ValueError("semantic=vlm needs a model: set `vlm_model` and, for a local server, `vlm_base_url`; "
+                             "the API key comes from OPENAI_API_KEY")
         if self.semantic == "manual" and not self.semantic_indices and self.method in ("koi", "koi-no-mcm"):
-            raise ValueError("semantic=manual needs semantic_indices (0-based, one per subgoal)")
+            raise ValueError("semantic=manual needs `semantic_indices` (0-based, one per subgoal)")
         for name in ("steps", "bc_steps", "eval_every", "eval_episodes", "checkpoint_every", "num_demos",
-                     "max_episode_steps", "batch_size", "buffer_size", "train_freq", "n_steps", "action_repeat",
+                     "batch_size", "buffer_size", "train_freq", "n_steps", "action_repeat",
                      "gradient_steps"):
             minimum = 0 if name in ("steps", "bc_steps") else 1
             if getattr(self, name) < minimum:
                 raise ValueError(f"`{name}` must be >= {minimum}, got {getattr(self, name)}")
 
-    def key_state_recipe(self) -> tuple[str | None, str]:
+    def key_state_recipe(self) -> tuple[str | None, MotionSource]:
         """(semantic source or None for the uniform marginal, motion source) for this method."""
         semantic, motion = METHODS[self.method]
         if semantic == "task":
@@ -285,6 +306,10 @@ def _matches(value: Any, expected: Any) -> bool:
         return any(_matches(value, argument) for argument in arguments)
     if expected is type(None):
         return value is None
+    if origin is typing.Literal:
+        return value in arguments
+    if origin is dict:
+        return isinstance(value, dict)
     if origin is tuple:
         return isinstance(value, tuple) and all(_matches(item, arguments[0]) for item in value)
     if expected is bool:
@@ -302,6 +327,10 @@ def _describe(expected: Any) -> str:
         return " or ".join(_describe(argument) for argument in arguments)
     if expected is type(None):
         return "null"
+    if origin is typing.Literal:
+        return "one of " + ", ".join(str(argument) for argument in arguments)
+    if origin is dict:
+        return 'a JSON object such as {"g": 9.81}'
     if origin is tuple:
         example = "[1024,1024]" if arguments[0] is int else '["near_object","success"]'
         return f"a JSON list of {'integers' if arguments[0] is int else 'strings'} such as {example}"

@@ -23,10 +23,10 @@ from typing import Literal
 
 import torch as th
 
+from koi_sb3.choices import PRECISIONS, Precision
+
 __all__ = ["PRECISIONS", "Precision", "autocast", "native_bf16", "read_cpu_flags", "resolve_precision"]
 
-Precision = Literal["fp32", "bf16", "auto"]
-PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "auto")
 # CPU flags (Linux /proc/cpuinfo names) of native bf16 matrix arithmetic.
 BF16_CPU_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
 

@@ -74,7 +74,11 @@ def setting_id(config: TrainConfig) -> str:
         >>> setting_id(TrainConfig(seed=0)) == setting_id(TrainConfig(seed=5)) != setting_id(TrainConfig(steps=7))
         True
     """
-    data = {key: value for key, value in config.to_json().items() if key not in _NOT_IN_SETTING}
+    # Fields at their default are left out, so a field added to TrainConfig later (at a default
+    # that keeps the old behaviour) leaves existing settings, and their directories, where they are.
+    defaults = TrainConfig().to_json()
+    data = {key: value for key, value in config.to_json().items()
+            if key not in _NOT_IN_SETTING and value != defaults[key]}
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:8]
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from gymnasium import spaces
 
 from koi_sb3.demos import Demonstration
+from koi_sb3.episode_rewards import REWARD_INFO_KEY, EpisodeRewards
 from koi_sb3.features import Featurizer
 from koi_sb3.rewards import OTRewarder, RewardScaler
 
@@ -52,9 +53,9 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         reg, max_iter: Sinkhorn settings (0.01 and 100 in the public code).
         info_key: where the episode result goes in the final step's info.
 
-    The final step's ``info[info_key]`` holds ``rewards`` ``(T,)`` (scaled, one per
-    step of the episode), ``raw_rewards`` (unscaled), ``scale``, ``demo_index``
-    (the best-matching demo) and ``total_cost``.
+    The final step's ``info[info_key]`` holds a :class:`koi_sb3.episode_rewards.EpisodeRewards`:
+    ``rewards`` ``(T,)`` (scaled, one per step of the episode), ``raw_rewards`` (unscaled),
+    ``scale``, ``demo_index`` (the best-matching demo) and ``total_cost``.
     """
 
     def __init__(
@@ -68,7 +69,7 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         step_reward: Literal["zero", "env"] = "zero",
         reg: float = 0.01,
         max_iter: int = 100,
-        info_key: str = "koi",
+        info_key: str = REWARD_INFO_KEY,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self, demos=demos, expert_weights=expert_weights, featurizer=featurizer, reward_scale=reward_scale,
@@ -129,7 +130,7 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         reward = float(env_reward) if self.step_reward == "env" else 0.0
         return observation, reward, terminated, truncated, info
 
-    def episode_rewards(self, observations: np.ndarray) -> dict[str, Any]:
+    def episode_rewards(self, observations: np.ndarray) -> EpisodeRewards:
         """OT rewards of one episode of flattened observations ``(T, d)`` (the states reached)."""
         match = self.rewarder(self._featurize(observations))
         scaled = self.scaler(match.rewards)

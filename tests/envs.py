@@ -20,9 +20,10 @@ class ContinuousCartPole(gym.Env[np.ndarray, np.ndarray]):
     ``info["centred"]`` flags |x| < 0.05.
     """
 
-    metadata = {"render_modes": []}  # noqa: RUF012
+    metadata = {"render_modes": ["rgb_array"]}  # noqa: RUF012
 
-    def __init__(self, max_steps: int = 50, start_noise: float = 0.05) -> None:
+    def __init__(self, max_steps: int = 50, start_noise: float = 0.05, render_mode: str | None = None) -> None:
+        self.render_mode = render_mode
         self.max_steps = max_steps
         self.start_noise = start_noise
         high = np.array([4.8, np.inf, 0.42, np.inf], dtype=np.float32)
@@ -54,6 +55,15 @@ class ContinuousCartPole(gym.Env[np.ndarray, np.ndarray]):
         info = {"centred": bool(abs(self.state[0]) < 0.05), "is_success": truncated}
         return self.state.astype(np.float32), 1.0, terminated, truncated, info
 
+    def render(self) -> np.ndarray | None:
+        """A 64x64 picture: the cart as a white column at its position on the track."""
+        if self.render_mode != "rgb_array":
+            return None
+        image = np.zeros((64, 64, 3), dtype=np.uint8)
+        column = int(np.clip((self.state[0] + 2.4) / 4.8 * 63, 0, 63))
+        image[:, column] = 255
+        return image
+
 
 def expert_action(observation: np.ndarray) -> np.ndarray:
     """A PD controller that keeps the pole up and the cart near the centre."""
@@ -76,3 +86,15 @@ def record_demo(env: gym.Env, seed: int = 0, policy=expert_action) -> Demonstrat
         done = terminated or truncated
     return Demonstration(np.array(observations, dtype=np.float64), np.array(actions, dtype=np.float64),
                          infos={"centred": np.array(centred)})
+
+
+def pendulum_controller(observation: np.ndarray) -> np.ndarray:
+    """A scripted Pendulum-v1 controller: pump energy while hanging, PD near the top (torque in [-2, 2])."""
+    cos, sin, speed = (float(v) for v in observation)
+    angle = np.arctan2(sin, cos)
+    if cos > 0.8:
+        torque = -10.0 * angle - 2.0 * speed
+    else:
+        energy = 0.5 * speed**2 + 10.0 * (cos - 1.0)  # 0 at the top
+        torque = -np.sign(speed * energy) * 2.0 if speed else 1.0
+    return np.clip(np.array([torque], dtype=np.float32), -2.0, 2.0)

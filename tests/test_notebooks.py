@@ -9,7 +9,7 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 def test_there_are_notebooks():
-    assert [p.stem for p in NOTEBOOKS] == ["01_key_states", "02_ot_rewards", "03_train_and_compare"]
+    assert [p.stem for p in NOTEBOOKS] == ["01_key_states", "02_ot_rewards", "03_train_and_compare", "04_any_env"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -17,11 +17,12 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from koi_sb3._files import atomic_write_text
+from koi_sb3.choices import MOTION_SOURCES, MarginalPreset, MotionSource, check_choice
 from koi_sb3.demos import Demonstration
 from koi_sb3.keystates.marginal import PRESETS, MarginalParameters, koi_weights
 from koi_sb3.keystates.motion import (
@@ -36,8 +37,6 @@ from koi_sb3.keystates.semantic import SemanticSource, validate_key_states
 __all__ = ["MOTION_SOURCES", "KeyStates", "compute_key_states", "key_states_path", "load_key_states",
            "save_key_states"]
 
-MotionSource = Literal["flow", "uniform", "state", "none"]
-MOTION_SOURCES: tuple[str, ...] = ("flow", "uniform", "state", "none")
 FORMAT = "koi-sb3-keystates/1"
 
 
@@ -97,7 +96,7 @@ def compute_key_states(
     demo: Demonstration,
     semantic: SemanticSource | None,
     motion: MotionSource = "flow",
-    marginal: str | MarginalParameters = "public-code",
+    marginal: MarginalPreset | MarginalParameters = "public-code",
     *,
     motion_every: int = 5,
     farneback: FarnebackParameters | None = None,
@@ -113,8 +112,7 @@ def compute_key_states(
         motion_every: spacing of the ``"uniform"`` motion ablation.
         farneback: optical-flow settings for ``"flow"``.
     """
-    if motion not in MOTION_SOURCES:
-        raise ValueError(f"unknown motion source {motion!r}; choose one of {list(MOTION_SOURCES)}")
+    check_choice("motion source", motion, MOTION_SOURCES)
     parameters = PRESETS[marginal] if isinstance(marginal, str) and marginal in PRESETS else marginal
     if isinstance(parameters, str):
         raise ValueError(f"unknown marginal preset {parameters!r}; choose one of {sorted(PRESETS)}")

@@ -123,7 +123,8 @@ class InfoFlagSemantic:
                 )
             true_steps = np.flatnonzero(np.asarray(demo.infos[flag]) > 0)
             if true_steps.size == 0:
-                raise ValueError(f"info flag {flag!r} never turns true in the demonstration")
+                raise ValueError(f"info flag {flag!r} never turns true in the demonstration (for an env without "
+                                 "subgoal flags choose another semantic source: uvd, uniform or manual)")
             indices.append(int(true_steps[0]) + 1)
         return validate_key_states(indices, demo.num_states, f"key states from info flags {list(self.flags)}")
 

@@ -1,0 +1,107 @@
+"""Evaluating a policy: deterministic episodes, success at the last step, and evaluations.csv.
+
+Success is ``info["is_success"]`` at an episode's last step (every suite's envs set it).
+
+Example:
+    >>> import gymnasium as gym
+    >>> class Zero:
+    ...     def predict(self, observation, deterministic=True):
+    ...         return [0.0], None
+    >>> result = evaluate_success(Zero(), gym.make("Pendulum-v1", max_episode_steps=5), episodes=2)
+    >>> result.success_rate, len(result.returns)
+    (0.0, 2)
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from koi_sb3._files import atomic_path
+from koi_sb3.demos import Demonstration
+
+__all__ = ["EVALUATIONS_HEADER", "EvaluationResult", "drop_evaluations_after", "evaluate_success",
+           "last_evaluation", "record_evaluation", "record_rollout"]
+
+EVALUATIONS_HEADER = ("step", "success_rate", "mean_return", "episodes")
+
+
+@dataclass(frozen=True)
+class EvaluationResult:
+    """Success rate (info["is_success"] at the final step) and mean env return over episodes."""
+
+    success_rate: float
+    mean_return: float
+    successes: tuple[bool, ...]
+    returns: tuple[float, ...]
+
+
+def record_rollout(model: Any, env: Any) -> tuple[Demonstration, float, bool]:
+    """One deterministic episode of ``model`` in a gymnasium ``env``: (episode, return, success)."""
+    observation, _ = env.reset()
+    observations, actions, done, total, info = [observation], [], False, 0.0, {}
+    while not done:
+        action, _ = model.predict(observation, deterministic=True)
+        observation, reward, terminated, truncated, info = env.step(action)
+        observations.append(observation)
+        actions.append(action)
+        total += float(reward)
+        done = terminated or truncated
+    episode = Demonstration(np.asarray(observations, dtype=np.float64).reshape(len(observations), -1),
+                            np.asarray(actions, dtype=np.float64).reshape(len(actions), -1))
+    return episode, total, bool(info.get("is_success", False))
+
+
+def evaluate_success(model: Any, env: Any, episodes: int) -> EvaluationResult:
+    """Run ``episodes`` deterministic episodes of ``model`` in a gymnasium ``env``."""
+    if episodes < 1:
+        raise ValueError(f"the number of evaluation episodes must be >= 1, got {episodes}")
+    outcomes = [record_rollout(model, env) for _ in range(episodes)]
+    successes, returns = tuple(o[2] for o in outcomes), tuple(o[1] for o in outcomes)
+    return EvaluationResult(float(np.mean(successes)), float(np.mean(returns)), successes, returns)
+
+
+def record_evaluation(model: Any, make_env: Callable[[], Any], episodes: int, step: int, csv_path: Path,
+                      on_result: Any = None) -> EvaluationResult:
+    """Evaluate in a fresh env from ``make_env`` (so every evaluation sees the same starts); append to the CSV."""
+    env = make_env()
+    try:
+        result = evaluate_success(model, env, episodes)
+    finally:
+        env.close()
+    new_file = not csv_path.exists()
+    with open(csv_path, "a", newline="") as file:
+        writer = csv.writer(file)
+        if new_file:
+            writer.writerow(EVALUATIONS_HEADER)
+        writer.writerow([step, result.success_rate, result.mean_return, episodes])
+    if hasattr(model, "_logger"):
+        model.logger.record("eval/success_rate", result.success_rate)
+        model.logger.record("eval/mean_return", result.mean_return)
+    if on_result is not None:
+        on_result(step, result)
+    return result
+
+
+def drop_evaluations_after(path: Path, step: int) -> None:
+    """Forget evaluations made after the checkpoint a resumed run continues from."""
+    if not path.exists():
+        return
+    rows = list(csv.reader(path.open()))
+    kept = [rows[0]] + [row for row in rows[1:] if int(row[0]) <= step]
+    with atomic_path(path) as temporary, open(temporary, "w", newline="") as file:
+        csv.writer(file).writerows(kept)
+
+
+def last_evaluation(path: Path) -> EvaluationResult | None:
+    """The last row of an evaluations.csv (success rate and mean return only)."""
+    rows = list(csv.DictReader(path.open()))
+    if not rows:
+        return None
+    last = rows[-1]
+    return EvaluationResult(float(last["success_rate"]), float(last["mean_return"]), (), ())

@@ -1,0 +1,142 @@
+"""A run directory: what `koi-sb3 train` writes, and how it reads it back.
+
+Every file is written through an atomic rename, so an interrupted command never leaves a
+half-written one. Layout::
+
+    config.json            resolved TrainConfig + package versions + git revision
+    demos.npz              the demos (when collected by the run)
+    keystates.json         key states and marginals used
+    evaluations.csv        step, success_rate, mean_return, episodes
+    logs/from_step_N/      SB3 logger output (progress.csv; TensorBoard when installed),
+                           one folder per segment of a resumed run
+    checkpoints/           latest.zip, state.json; latest_replay_buffer.pkl until the run
+                           finishes (kept with keep_replay_buffer)
+    final_model.zip        the trained KOIDDPG
+    learning_curve.png     success rate against env steps (the BC level dotted)
+    diagnostics.png        critic against returns, lam, demo MSE (see docs/training.md)
+
+Example:
+    >>> import tempfile
+    >>> from koi_sb3.config import TrainConfig
+    >>> run = Path(tempfile.mkdtemp())
+    >>> write_config(run, TrainConfig(task="door-open-v3"))
+    >>> load_run_config(run).task
+    'door-open-v3'
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import subprocess
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from koi_sb3._files import atomic_path, atomic_write_text
+from koi_sb3.config import TrainConfig, config_from_json, dumps
+
+__all__ = ["CHECKPOINT", "REPLAY_BUFFER", "clear_unstarted_run", "load_run_config", "make_logger",
+           "resolved_config_json", "run_metadata", "save_checkpoint", "write_config", "write_final_model"]
+
+CHECKPOINT = Path("checkpoints") / "latest.zip"
+REPLAY_BUFFER = Path("checkpoints") / "latest_replay_buffer.pkl"
+STATE = Path("checkpoints") / "state.json"
+
+
+def run_metadata() -> dict[str, Any]:
+    """Package versions and git revision, saved with every run's config."""
+    versions: dict[str, str | None] = {}
+    for package in ("koi-sb3", "stable-baselines3", "gymnasium", "metaworld", "mujoco", "torch", "pot",
+                    "opencv-python-headless", "numpy"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = None
+    try:
+        revision = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                                  cwd=Path(__file__).parent, check=False).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        revision = None
+    return {"versions": versions, "git_revision": revision, "python": platform.python_version()}
+
+
+def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
+    """The config JSON that config.json stores (and `--dry-run` prints, with ``extra`` entries)."""
+    from stable_baselines3.common.utils import get_device
+
+    from koi_sb3.precision import resolve_precision
+
+    device = get_device(config.device)
+    return dumps(config, **run_metadata(), resolved_device=str(device),
+                 resolved_precision=resolve_precision(config.precision, device), **extra)
+
+
+def write_config(run_dir: Path, config: TrainConfig) -> None:
+    """Write ``run_dir/config.json`` (creating the folder)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_dir / "config.json", resolved_config_json(config) + "\n")
+
+
+def load_run_config(run_dir: str | os.PathLike[str]) -> TrainConfig:
+    """The config of a run directory (from its config.json)."""
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} is not a run directory: {path} does not exist")
+    return config_from_json(json.loads(path.read_text()))
+
+
+def read_state(run_dir: Path) -> dict[str, Any]:
+    """checkpoints/state.json (step count and reward scale of the last checkpoint); {} before the first."""
+    path = run_dir / STATE
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def save_checkpoint(model: Any, run_dir: Path, wrapper: Any) -> Path:
+    """Write checkpoints/latest.zip, its replay buffer and state.json; return the model path."""
+    (run_dir / CHECKPOINT).parent.mkdir(exist_ok=True)
+    with atomic_path(run_dir / CHECKPOINT) as temporary:
+        model.save(temporary)
+    with atomic_path(run_dir / REPLAY_BUFFER) as temporary:
+        model.save_replay_buffer(temporary)
+    state = {"num_timesteps": model.num_timesteps, "reward_scale": wrapper.scaler.scale}
+    atomic_write_text(run_dir / STATE, json.dumps(state) + "\n")
+    return run_dir / CHECKPOINT
+
+
+def make_logger(run_dir: Path, start_step: int) -> Any:
+    """SB3's logger into logs/from_step_N (CSV; TensorBoard when installed)."""
+    from stable_baselines3.common.logger import configure
+
+    # SB3's CSV output truncates its file, so each segment of a resumed run gets its own folder.
+    folder = run_dir / "logs" / f"from_step_{start_step}"
+    formats = ["csv"]
+    try:
+        import tensorboard  # noqa: F401
+
+        formats.append("tensorboard")
+    except ImportError:
+        pass
+    return configure(str(folder), formats)
+
+
+def clear_unstarted_run(run_dir: Path) -> None:
+    """Remove what an attempt that stopped before its first checkpoint left (its demos stay: they are whole)."""
+    for name in ("config.json", "keystates.json", "evaluations.csv", "learning_curve.png", "diagnostics.png"):
+        (run_dir / name).unlink(missing_ok=True)
+    shutil.rmtree(run_dir / "logs", ignore_errors=True)
+
+
+def write_final_model(model: Any, run_dir: Path) -> Path:
+    """final_model.zip, learning_curve.png and (with diagnostics logged) diagnostics.png."""
+    from koi_sb3.plots import plot_diagnostics, plot_learning_curves, read_diagnostics
+
+    final_model = run_dir / "final_model.zip"
+    with atomic_path(final_model) as temporary:
+        model.save(temporary)
+    plot_learning_curves([run_dir], run_dir / "learning_curve.png")
+    if "diag/q_data" in read_diagnostics(run_dir):
+        plot_diagnostics(run_dir, run_dir / "diagnostics.png")
+    return final_model

@@ -1,0 +1,116 @@
+"""The Meta-World suite: MT1 tasks, their scripted experts, subgoal flags and relative features.
+
+The env construction itself is :mod:`koi_sb3.metaworld_env`; this module maps a run's
+config onto it (protocol, variations, evaluation draws).
+
+Example:
+    >>> from koi_sb3.config import TrainConfig
+    >>> suite = MetaWorldSuite()
+    >>> suite.subgoal_flags(TrainConfig(task="drawer-open-v3"))
+    ('near_object', 'success')
+    >>> suite.make_env(TrainConfig(task="drawer-open-v3")).observation_space.shape
+    (39,)
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import gymnasium as gym
+
+from koi_sb3.demos import Demonstration, save_demos
+from koi_sb3.features import Featurizer, RelativeMetaWorldFeatures
+from koi_sb3.metaworld_env import check_task, make_metaworld_env, record_expert_demo
+from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, Suite
+
+if TYPE_CHECKING:
+    from koi_sb3.config import TrainConfig
+
+__all__ = ["TASK_FLAGS", "MetaWorldSuite", "collect_expert_demos"]
+
+# Simulator signals that mark subgoals of the paper's tasks for the offline "info" source.
+# (`grasp_success` is already true at the first step of most tasks, so it only marks bin-picking.)
+TASK_FLAGS: dict[str, tuple[str, ...]] = {
+    "bin-picking-v3": ("near_object", "grasp_success", "success"),
+    "button-press-topdown-v3": ("near_object", "success"),
+    "door-open-v3": ("success",),
+    "door-unlock-v3": ("near_object", "success"),
+    "drawer-close-v3": ("success",),
+    "drawer-open-v3": ("near_object", "success"),
+}
+
+
+class MetaWorldSuite(Suite):
+    """Meta-World v3 MT1 tasks with 39-value state observations (``koi_sb3.metaworld_env``)."""
+
+    name = "metaworld"
+    protocols = ("paper", "fixed-variation")
+    features = ("relative", "standardized", "raw")
+    has_expert = True
+
+    def check_task(self, task: str) -> None:
+        check_task(task)
+
+    def check(self, config: TrainConfig) -> None:
+        super().check(config)
+        if config.max_episode_steps is None:
+            raise ValueError("suite metaworld needs `max_episode_steps` (the public code's 150)")
+
+    def make_env(self, config: TrainConfig, *, evaluation: bool = False) -> gym.Env[Any, Any]:
+        """The run's env. An evaluation env draws its variations apart from training's and cycles
+        through all of them in a fixed shuffled order, so each evaluation of a run sees the same ones."""
+        assert config.max_episode_steps is not None  # checked by `check`
+        return make_metaworld_env(config.task, config.task_seed, max_steps=config.max_episode_steps,
+                                  task_variation=config.task_variation, action_repeat=config.action_repeat,
+                                  variation_seed=config.seed + (EVALUATION_SEED_OFFSET if evaluation else 0),
+                                  cycle_variations=evaluation)
+
+    def record_expert_demos(self, config: TrainConfig, episodes: int,
+                            out: str | os.PathLike[str]) -> list[Demonstration]:
+        return collect_expert_demos(config.task, episodes, out, task_seed=config.task_seed,
+                                    action_repeat=config.action_repeat)
+
+    def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
+        return tuple(config.semantic_flags) or TASK_FLAGS.get(config.task, ("success",))
+
+    def task_description(self, task: str) -> str:
+        return task.removesuffix("-v3").replace("-", " ")
+
+    def featurizer(self, config: TrainConfig, demos: Sequence[Demonstration]) -> Featurizer | None:
+        if config.features == "relative":
+            return RelativeMetaWorldFeatures.fit([d.observations for d in demos], min_std=config.feature_min_std)
+        return super().featurizer(config, demos)
+
+
+def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], *, task_seed: int = 0,
+                         max_steps: int = 500, success_margin: int = 10, render: bool = True,
+                         image_size: int = 84, max_failures: int = 5, action_repeat: int = 2) -> list[Demonstration]:
+    """Record ``episodes`` successful scripted-expert demos and write them to ``out`` (.npz).
+
+    Demo k is recorded on task variation k (of ``task_seed``'s 50); a variation where
+    the expert fails within ``max_steps`` is skipped, and ``max_failures`` failures in a
+    row end the search. ``action_repeat`` must be the training env's. The file is written
+    once, atomically, at the end.
+    """
+    check_task(task)
+    if not 1 <= episodes <= 50:
+        raise ValueError(f"`episodes` must be between 1 and 50 (one per task variation), got {episodes}")
+    demos: list[Demonstration] = []
+    failures = 0
+    for variation in range(50):
+        demo = record_expert_demo(task, task_seed, task_variation=variation, max_steps=max_steps,
+                                  success_margin=success_margin, render=render, image_size=image_size,
+                                  action_repeat=action_repeat)
+        failures = 0 if demo is not None else failures + 1
+        if demo is not None:
+            demos.append(demo)
+        if len(demos) == episodes or failures == max_failures:
+            break
+    if len(demos) < episodes:
+        raise RuntimeError(f"the scripted expert of {task} succeeded {len(demos)} times before failing "
+                           f"{failures} times in a row within {max_steps} steps; {episodes} demos were asked for")
+    save_demos(Path(out), demos)
+    return demos
