@@ -65,6 +65,7 @@ FIELD_OPTIONS = {
     "semantic_indices": "--indices", "env_kwargs": "--env-kwargs", "success_key": "--success-key",
     "bc_steps": "--bc-steps", "bc_weight_mode": "--bc-weight-mode", "eval_every": "--eval-every",
     "eval_episodes": "--eval-episodes", "keep_replay_buffer": "--keep-buffer", "steps": "--steps",
+    "api_key": "--api-key",  # not a config field: used, never saved
 }
 
 
@@ -75,7 +76,7 @@ def as_cli_message(message: str) -> str:
         >>> as_cli_message("semantic=vlm needs `vlm_model`; set `max_episode_steps`")
         'semantic=vlm needs `--model`; set `--set max_episode_steps=...`'
     """
-    names = {f.name for f in fields(TrainConfig)}
+    names = {f.name for f in fields(TrainConfig)} | set(FIELD_OPTIONS)
 
     def option(match: re.Match[str]) -> str:
         name = match.group(1)
@@ -86,8 +87,15 @@ def as_cli_message(message: str) -> str:
     return re.sub(r"`([a-z_]+)`", option, message)
 
 
-def friendly_errors(command: F) -> F:
-    """Turn library errors on bad input into one clear line and a non-zero exit."""
+def friendly_errors(command: F, *, translate: bool = True) -> F:
+    """Turn library errors on bad input into one clear line and a non-zero exit.
+
+    ``translate``: name config fields by this command's options (not for `sweep`, whose spec
+    file names the fields themselves).
+    """
+    def message(error: BaseException) -> str:
+        return escape(as_cli_message(str(error)) if translate else str(error))
+
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
@@ -95,10 +103,10 @@ def friendly_errors(command: F) -> F:
         except typer.Exit:
             raise  # a command's own exit status (typer.Exit is a RuntimeError)
         except (ValueError, KeyError, FileNotFoundError, FileExistsError) as error:
-            errors.print(f"[red]error:[/red] {escape(as_cli_message(str(error)))}")
+            errors.print(f"[red]error:[/red] {message(error)}")
             raise typer.Exit(2) from error
         except (RuntimeError, OSError) as error:  # includes VLMError
-            errors.print(f"[red]error:[/red] {escape(as_cli_message(str(error)))}")
+            errors.print(f"[red]error:[/red] {message(error)}")
             raise typer.Exit(1) from error
     return wrapper  # type: ignore[return-value]
 
@@ -132,8 +140,8 @@ def parse_setting(text: str) -> tuple[str, Any]:
         value = raw
     try:
         return key, checked_field_value(key, value)
-    except ValueError as error:
-        raise ValueError(f"--set {text}: {error}") from None
+    except ValueError as error:  # the field is named by --set itself here, not by its own option
+        raise ValueError(f"--set {text}: {str(error).replace(f'`{key}`', key)}") from None
 
 
 # ---- which env: --task (a suite's task, Meta-World by default) or --env (any gymnasium env) -------
@@ -626,7 +634,7 @@ def reward(
 
 
 @app.command()
-@friendly_errors
+@functools.partial(friendly_errors, translate=False)
 def sweep(
     spec_file: Annotated[Path, typer.Argument(metavar="SPEC", help="A TOML sweep spec (see docs/cli.md).")],
     dry_run: Annotated[bool, typer.Option(help="List the runs and their status; start nothing.")] = False,

@@ -121,7 +121,7 @@ class OpenAIChatClient:
         key = api_key or os.environ.get(settings.api_key_env)
         if not key:
             if settings.base_url is None:
-                raise VLMError(f"no API key: set {settings.api_key_env} (or pass --api-key) for the hosted API")
+                raise VLMError(f"no API key: set {settings.api_key_env} (or pass `api_key`) for the hosted API")
             key = "not-needed"  # local servers (vLLM, Ollama, LM Studio) accept any key
         self._openai = openai
         self._client = openai.OpenAI(api_key=key, base_url=settings.base_url, timeout=settings.timeout,

@@ -49,7 +49,7 @@ def test_bad_train_options(tmp_path):
     result = invoke("train", "--method", "gail", "--out", tmp_path / "r", "--dry-run")
     assert result.exit_code == 2 and "unknown method 'gail'" in result.output
     result = invoke("train", "--set", "colour=red", "--dry-run")
-    assert result.exit_code == 2 and "unknown config field `colour`" in result.output
+    assert result.exit_code == 2 and "--set colour=red: unknown config field colour; the fields are" in result.output
     result = invoke("train", "--indices", "a,b", "--dry-run")
     assert result.exit_code == 2 and "comma-separated integers" in result.output
 
@@ -276,7 +276,8 @@ def test_corrupt_input_files_get_one_line_and_leave_a_restartable_run(demo_file,
 
 def test_an_unknown_bc_weight_mode_is_refused_before_anything_is_written(tmp_path):
     result = invoke("train", "--set", "bc_weight_mode=bogus", "--out", tmp_path / "run")
-    assert result.exit_code == 2 and "takes one of qfilter, constant, linear, off; got 'bogus'" in result.output
+    assert result.exit_code == 2
+    assert "bc_weight_mode takes one of qfilter, constant, linear, off; got 'bogus'" in result.output
     result = invoke("train", "--set", "bc_loss_form=l3", "--out", tmp_path / "run")
-    assert result.exit_code == 2 and "unknown bc_loss_form 'l3'" in result.output
+    assert result.exit_code == 2 and "bc_loss_form takes one of gaussian-nll, norm; got 'l3'" in result.output
     assert not (tmp_path / "run").exists()

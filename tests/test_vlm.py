@@ -209,6 +209,6 @@ def test_cli_vlm_without_model_fails_fast(tmp_path):
     frames = np.zeros((11, 8, 8, 3), np.uint8)
     save_demos(tmp_path / "d.npz", [Demonstration(np.zeros((11, 2)), np.zeros((10, 1)), frames=frames)])
     result = CliRunner().invoke(app, ["keystates", str(tmp_path / "d.npz"), "--semantic", "vlm"])
-    assert result.exit_code == 2 and "needs --model" in result.output
+    assert result.exit_code == 2 and "needs a model: set `--model`" in result.output
     result = CliRunner().invoke(app, ["train", "--semantic", "vlm", "--dry-run"])
     assert result.exit_code == 2 and "needs a model" in result.output
