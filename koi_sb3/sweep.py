@@ -139,10 +139,15 @@ class SweepSpec:
                    fixed=fixed, workers=workers)
         try:
             runs = spec.runs()  # every combination must be a valid config (an unknown method, say)
-            from koi_sb3.metaworld_env import check_task
+            from koi_sb3.suites import get_suite
 
-            for task in sorted({run.config.task for run in runs}):
-                check_task(task)
+            checked: set[tuple[str, str, str, str]] = set()
+            for run in runs:  # each suite checks its task, protocol, observation mode and features
+                config = run.config
+                key = (config.suite, config.task, config.protocol, config.features)
+                if key not in checked:
+                    get_suite(config.suite).check(config)
+                    checked.add(key)
         except ValueError as error:
             raise ValueError(f"{source}: {error}") from None
         return spec

@@ -51,6 +51,15 @@ def test_seeds_share_a_setting_and_a_changed_setting_gets_a_new_directory(tmp_pa
     assert [r.label for r in labelled.runs()] == ["koi features=standardized", "koi features=relative"]
 
 
+def test_a_sweep_over_a_gymnasium_env(tmp_path):
+    spec = write_spec(tmp_path / "pendulum.toml", tmp_path / "out", {"method": ["koi", "rot"]},
+                      {"suite": "gymnasium", "task": "Pendulum-v1", "demos": "demos.npz", "semantic": "uniform"},
+                      protocol="native")
+    runs = load_spec(spec).runs()
+    assert [r.run_dir.parent.parent.name for r in runs] == ["Pendulum-v1", "Pendulum-v1"]
+    assert all(r.config.suite == "gymnasium" and r.config.features == "standardized" for r in runs)
+
+
 @pytest.mark.parametrize(("text", "message"), [
     ("colour = 1\n", "unknown key(s) colour; a spec has root, protocol, workers, grid, fixed"),
     ("[grid]\nmethod = ['koi', 'gail']\n", "unknown method 'gail'"),
@@ -61,6 +70,8 @@ def test_seeds_share_a_setting_and_a_changed_setting_gets_a_new_directory(tmp_pa
     ("protocol = 'easy'\n", "unknown protocol 'easy'"),
     ("[grid]\ntask = ['drawer-opne-v3']\n", "unknown Meta-World task 'drawer-opne-v3'"),
     ("[grid]\nseed = [0, 0]\n", "resolve to the same config"),
+    ("protocol = 'native'\n[fixed]\nsuite = 'gymnasium'\ntask = 'Pendulm-v1'\n", "unknown gymnasium env 'Pendulm-v1'"),
+    ("[fixed]\nsuite = 'gymnasium'\ntask = 'Pendulum-v1'\n", "unknown protocol for suite gymnasium 'paper'"),
     ("[grid\nseed = [0]\n", "is not valid TOML"),
 ])
 def test_a_bad_spec_is_one_clear_error_and_writes_nothing(tmp_path, text, message):
