@@ -353,8 +353,9 @@ def keystates(
 
     suite_name, task_name = resolve_env(task, env, suite)
     assert task_name is not None
-    config = TrainConfig(suite=suite_name, task=task_name, semantic_flags=parse_names(flags),
-                         semantic=semantic, marginal=marginal, motion=motion)  # type: ignore[arg-type]
+    # Typer gives strings; TrainConfig checks each named choice (and says which are accepted).
+    options: dict[str, Any] = {"semantic": semantic, "marginal": marginal, "motion": motion}
+    config = TrainConfig(suite=suite_name, task=task_name, semantic_flags=parse_names(flags), **options)
     chosen_suite = get_suite(suite_name)
     chosen_suite.check_task(task_name)
     demos = load_demos(demo)
@@ -362,7 +363,7 @@ def keystates(
     source = make_semantic_source(semantic, flags=chosen_suite.subgoal_flags(config),
                                   indices=parse_ints(indices, "--indices"), every=every, vlm=vlm,
                                   description=chosen_suite.task_description(task_name))
-    keys = [compute_key_states(d, source, motion or ("flow" if d.frames is not None else "state"),  # type: ignore[arg-type]
+    keys = [compute_key_states(d, source, config.motion or ("flow" if d.frames is not None else "state"),
                                config.marginal) for d in demos]
     json_path = key_states_path(demo)
     save_key_states(json_path, keys)
@@ -513,7 +514,8 @@ def evaluate(
     config = load_run_config(run_dir) if (run_dir / "config.json").is_file() else TrainConfig()
     if task or env:
         suite_name, task_name = resolve_env(task, env, suite)
-        config = replace(config, suite=suite_name, task=task_name)  # type: ignore[arg-type]
+        assert task_name is not None
+        config = replace(config, suite=suite_name, task=task_name)
     if env_kwargs is not None:
         config = replace(config, env_kwargs=parse_env_kwargs(env_kwargs))
     get_suite(config.suite).check_task(config.task)
