@@ -207,9 +207,9 @@ def collect(
     minari: Annotated[str | None, typer.Option(help="A local Minari dataset id (nothing is downloaded); with --env "
                                                "its spaces are checked against the env's.")] = None,
     episodes: Annotated[int, typer.Option(help="Demos to record (Meta-World: demo k on task variation k); with "
-                                          "--minari, the first N episodes (default: all).")] = 1,
-    all_episodes: Annotated[bool, typer.Option(help="Keep failed episodes too (success is known when the env sets "
-                                               "info[success_key]).")] = False,
+                                          "--minari, the first N episodes.")] = 1,
+    all_episodes: Annotated[bool, typer.Option(help="Keep failed episodes too (success is known where the env "
+                                               "reports it under --success-key).")] = False,
     out: Annotated[Path, typer.Option(help="Folder for demos.npz.")] = Path("demos"),
     suite: SuiteOption = None,
     env_kwargs: EnvKwargsOption = None,
@@ -222,8 +222,9 @@ def collect(
     max_steps: Annotated[int, typer.Option(help="Step limit of a Meta-World expert episode (cut at success + "
                                            "margin).")] = 500,
     success_margin: Annotated[int, typer.Option(help="Steps kept after the first success (Meta-World).")] = 10,
-    action_repeat: Annotated[int, typer.Option(help=HELP["action_repeat"] + " Use the training protocol's "
-                                               "(paper: 2, fixed-variation: 1, native: 1).")] = 2,
+    action_repeat: Annotated[int | None, typer.Option(help=HELP["action_repeat"] + " Use the training "
+                                                      "protocol's. Default: the suite's (Meta-World's paper "
+                                                      "protocol: 2; --env: 1).")] = None,
     dry_run: Annotated[bool, typer.Option(help="Say which suite, env and source would be used; record nothing.")]
     = False,
 ) -> None:
@@ -245,7 +246,9 @@ def collect(
                          "--minari DATASET")
     else:
         source = f"policy {policy}"
-    values: dict[str, Any] = {"action_repeat": action_repeat, "task_seed": task_seed}
+    values: dict[str, Any] = {"task_seed": task_seed}
+    if action_repeat is not None:
+        values["action_repeat"] = action_repeat
     if max_episode_steps is not None:
         values["max_episode_steps"] = max_episode_steps
     config = None if task_name is None else env_config(suite_name, task_name, env_kwargs, success_key, **values)
@@ -253,6 +256,7 @@ def collect(
         get_suite(config.suite).check_task(config.task)  # before the folder exists: bad input leaves nothing
     if dry_run:
         console.print_json(json.dumps({"suite": suite_name, "task": task_name, "source": source,
+                                       "action_repeat": None if config is None else config.action_repeat,
                                        "episodes": episodes, "out": str(out / "demos.npz")}))
         return
     path = out / "demos.npz"

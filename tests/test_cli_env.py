@@ -24,6 +24,17 @@ def one_line_error(result, *fragments):
         assert fragment in result.output, result.output
 
 
+def test_collect_dry_run_shows_the_suite_and_the_protocol_s_action_repeat(tmp_path):
+    result = invoke("collect", "--env", "Pendulum-v1", "--policy", "envs:pendulum_controller", "--dry-run",
+                    "--out", tmp_path / "d")
+    shown = json.loads(result.output)
+    assert (shown["suite"], shown["source"], shown["action_repeat"]) == (
+        "gymnasium", "policy envs:pendulum_controller", 1)
+    shown = json.loads(invoke("collect", "--task", "door-open-v3", "--dry-run", "--out", tmp_path / "d").output)
+    assert (shown["suite"], shown["source"], shown["action_repeat"]) == ("metaworld", "the suite's scripted expert", 2)
+    assert not (tmp_path / "d").exists()
+
+
 def test_pendulum_with_a_scripted_controller(tmp_path):
     demos = tmp_path / "demos"
     result = invoke("collect", "--env", "Pendulum-v1", "--policy", "envs:pendulum_controller", "--episodes", 2,
