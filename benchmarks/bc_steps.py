@@ -2,7 +2,7 @@
 
 For each step count and seed: a `koi-sb3 train --method bc` run (the paper protocol's
 50-episode evaluation of the BC policy alone) into ROOT/TASK/bcN/seedS, skipped when it
-exists, then the actor's mean squared error on the demo's actions.
+exists, then the actor's mean squared error on the demo's actions (`KOIDDPG.demo_mse`).
 
     python benchmarks/bc_steps.py --task drawer-open-v3 --steps 5000 10000 20000 50000 --seeds 0 1 2
 
@@ -22,25 +22,14 @@ from pathlib import Path
 for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
-import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from cost import machine  # noqa: E402 (benchmarks/ is the script's folder)
 
 from koi_sb3.algorithm import KOIDDPG  # noqa: E402
 from koi_sb3.config import config_for_protocol  # noqa: E402
-from koi_sb3.demos import load_demos  # noqa: E402
 from koi_sb3.pipeline import train  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def demo_mse(run_dir: Path) -> float:
-    """Mean squared error of the BC actor on the demo's (clipped) actions."""
-    model = KOIDDPG.load(run_dir / "final_model.zip", device="cpu")
-    demo = load_demos(run_dir / "demos.npz")[0]
-    with th.no_grad():
-        actions = model.actor(th.as_tensor(demo.observations[:-1], dtype=th.float32)).numpy()
-    return float(((actions - np.clip(demo.actions, -1, 1)) ** 2).mean())
 
 
 def main() -> None:
@@ -61,7 +50,8 @@ def main() -> None:
                 train(config_for_protocol("paper", task=args.task, method="bc", bc_steps=steps, steps=0, seed=seed,
                                           torch_threads=1), run_dir)
             success = float(next(csv.DictReader((run_dir / "evaluations.csv").open()))["success_rate"])
-            rows.append({"bc_steps": steps, "seed": seed, "success": success, "demo_mse": demo_mse(run_dir)})
+            demo_mse = KOIDDPG.load(run_dir / "final_model.zip", device="cpu").demo_mse()
+            rows.append({"bc_steps": steps, "seed": seed, "success": success, "demo_mse": demo_mse})
     elapsed = time.perf_counter() - start
     out = REPO / "docs" / "results" / f"{args.name}.json"
     out.write_text(json.dumps({"command": "python benchmarks/bc_steps.py " + " ".join(sys.argv[1:]),

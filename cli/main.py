@@ -548,9 +548,7 @@ def plot(
     from koi_sb3.plots import plot_learning_curves
     from koi_sb3.run_dir import load_run_config
 
-    if task is not None and env is not None:
-        raise ValueError(f"--task {task!r} and --env {env!r} both name the env; give one")
-    wanted = task or env
+    _, wanted = resolve_env(task, env, None, default_task=None)
     if wanted is not None:
         run_dirs = [run for run in run_dirs if load_run_config(run).task == wanted]
         if not run_dirs:

@@ -6,9 +6,9 @@ env ``suites``, and the CLI. The names below load their layer on first use, so
 ``import koi_sb3.rewards`` does not import SB3.
 
 Example:
-    >>> import sys, koi_sb3
-    >>> "stable_baselines3" in sys.modules or koi_sb3.KOIDDPG.__name__ == "KOIDDPG"
-    True
+    >>> import koi_sb3
+    >>> koi_sb3.KOIDDPG.__module__, koi_sb3.ot_rewards.__module__
+    ('koi_sb3.algorithm', 'koi_sb3.rewards')
 """
 
 from __future__ import annotations

@@ -17,9 +17,9 @@ from __future__ import annotations
 from typing import Any, Literal, get_args
 
 __all__ = [
-    "BC_LOSS_FORMS", "BC_WEIGHT_MODES", "FEATURES", "MARGINAL_PRESETS", "MOTION_SOURCES", "OBSERVATION_MODES",
-    "PRECISIONS", "SEMANTIC_SOURCES", "BCLossForm", "BCWeightMode", "Features", "MarginalPreset", "MotionSource",
-    "ObservationMode", "Precision", "SemanticSourceName", "check_choice",
+    "BC_LOSS_FORMS", "BC_WEIGHT_MODES", "FEATURES", "MARGINAL_PRESETS", "MOTION_SOURCES", "NETWORKS",
+    "OBSERVATION_MODES", "PRECISIONS", "SEMANTIC_SOURCES", "BCLossForm", "BCWeightMode", "Features", "MarginalPreset",
+    "MotionSource", "NetShape", "ObservationMode", "Precision", "SemanticSourceName", "check_choice",
 ]
 
 BCWeightMode = Literal["qfilter", "constant", "linear", "off"]
@@ -30,6 +30,7 @@ MarginalPreset = Literal["public-code", "paper"]
 SemanticSourceName = Literal["info", "manual", "uniform", "uvd", "vlm"]
 Features = Literal["relative", "standardized", "raw"]
 ObservationMode = Literal["state"]
+NetShape = Literal["sb3", "public-code"]
 
 BC_WEIGHT_MODES: tuple[BCWeightMode, ...] = get_args(BCWeightMode)
 BC_LOSS_FORMS: tuple[BCLossForm, ...] = get_args(BCLossForm)
@@ -39,6 +40,7 @@ MARGINAL_PRESETS: tuple[MarginalPreset, ...] = get_args(MarginalPreset)
 SEMANTIC_SOURCES: tuple[SemanticSourceName, ...] = get_args(SemanticSourceName)
 FEATURES: tuple[Features, ...] = get_args(Features)
 OBSERVATION_MODES: tuple[ObservationMode, ...] = get_args(ObservationMode)
+NETWORKS: tuple[NetShape, ...] = get_args(NetShape)
 
 
 def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:

@@ -22,6 +22,7 @@ from koi_sb3.choices import (
     FEATURES,
     MARGINAL_PRESETS,
     MOTION_SOURCES,
+    NETWORKS,
     OBSERVATION_MODES,
     PRECISIONS,
     SEMANTIC_SOURCES,
@@ -30,6 +31,7 @@ from koi_sb3.choices import (
     Features,
     MarginalPreset,
     MotionSource,
+    NetShape,
     ObservationMode,
     Precision,
     SemanticSourceName,
@@ -108,7 +110,8 @@ class TrainConfig:
     semantic_indices: tuple[int, ...] = ()
     """0-based key states for semantic=manual (the last one is the goal)."""
     semantic_flags: tuple[str, ...] = ()
-    """Info flags for semantic=info; when empty, the suite's for the task (Meta-World's presets; success_key)."""
+    """Info flags for semantic=info; when empty, the suite's for the task (Meta-World's presets; elsewhere
+    is_success, which the gymnasium suite sets from success_key)."""
     semantic_every: int = 10
     """Spacing of uniform key states (the ablations' 10)."""
     vlm_model: str | None = None
@@ -140,7 +143,7 @@ class TrainConfig:
     """lam of the BC regulariser: qfilter (the paper, public code) | linear (linear(1, 0.1, 20000)) | constant | off."""
     bc_alpha: float = 0.03
     """Weight alpha of the BC regulariser."""
-    net: str = "sb3"
+    net: NetShape = "sb3"
     """Network shape: sb3 (plain MLP) | public-code (Linear-LayerNorm-Tanh trunk to 50 features first)."""
     net_arch: tuple[int, ...] = (256, 256)
     """Hidden layers of actor and critics (the paper: 1024, 1024)."""
@@ -208,7 +211,7 @@ class TrainConfig:
             check_choice("motion source", self.motion, MOTION_SOURCES)
         check_choice("features", self.features, FEATURES)
         check_choice("protocol", self.protocol, tuple(PROTOCOLS))
-        check_choice("net", self.net, ("sb3", "public-code"))
+        check_choice("net", self.net, NETWORKS)
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("bc_weight_mode", self.bc_weight_mode, BC_WEIGHT_MODES)
         check_choice("bc_loss_form", self.bc_loss_form, BC_LOSS_FORMS)

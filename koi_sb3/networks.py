@@ -25,9 +25,10 @@ from stable_baselines3.common.policies import ContinuousCritic
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.td3.policies import TD3Policy
 
+from koi_sb3.choices import NETWORKS, NetShape, check_choice
+
 __all__ = ["NETWORKS", "KOIPolicy", "TrunkFeatures", "policy_kwargs_for"]
 
-NETWORKS: tuple[str, ...] = ("sb3", "public-code")
 
 
 class TrunkFeatures(BaseFeaturesExtractor):
@@ -80,11 +81,10 @@ class KOIPolicy(TD3Policy):
         return {**super()._get_constructor_parameters(), "critic_layer_norm": self.critic_layer_norm}
 
 
-def policy_kwargs_for(net: str, net_arch: Sequence[int], n_critics: int = 2, features_dim: int = 50,
+def policy_kwargs_for(net: NetShape, net_arch: Sequence[int], n_critics: int = 2, features_dim: int = 50,
                       critic_layer_norm: bool = False) -> dict[str, Any]:
     """SB3 ``policy_kwargs`` for a network preset (see the module docstring) for :class:`KOIPolicy`."""
-    if net not in NETWORKS:
-        raise ValueError(f"unknown net {net!r}; choose one of {', '.join(NETWORKS)}")
+    check_choice("net", net, NETWORKS)
     kwargs: dict[str, Any] = {"net_arch": list(net_arch), "n_critics": n_critics}
     if critic_layer_norm:
         kwargs["critic_layer_norm"] = True

@@ -141,13 +141,8 @@ class SweepSpec:
             runs = spec.runs()  # every combination must be a valid config (an unknown method, say)
             from koi_sb3.suites import get_suite
 
-            checked: set[tuple[str, str, str, str]] = set()
             for run in runs:  # each suite checks its task, protocol, observation mode and features
-                config = run.config
-                key = (config.suite, config.task, config.protocol, config.features)
-                if key not in checked:
-                    get_suite(config.suite).check(config)
-                    checked.add(key)
+                get_suite(run.config.suite).check(run.config)
         except ValueError as error:
             raise ValueError(f"{source}: {error}") from None
         return spec
