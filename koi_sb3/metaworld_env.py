@@ -20,6 +20,7 @@ import gymnasium as gym
 import numpy as np
 
 from koi_sb3.demos import Demonstration
+from koi_sb3.suites.base import ActionRepeat  # re-exported: it was defined here first
 
 __all__ = [
     "PAPER_TASKS",
@@ -96,35 +97,6 @@ class MetaWorldAdapter(gym.Wrapper[Any, Any, Any, Any]):
                 raise RuntimeError(f"{GL_HELP} ({error})") from error
             raise
         return None if frame is None else np.ascontiguousarray(frame[::-1])
-
-
-class ActionRepeat(gym.Wrapper[Any, Any, Any, Any]):
-    """Repeat each agent action ``repeat`` times (the public code's action repeat 2).
-
-    Rewards are summed; the episode ends early if the simulator terminates or truncates;
-    the observation and info are the last simulator step's (so success is read there).
-
-    Example:
-        >>> env = ActionRepeat(gym.make("Pendulum-v1", max_episode_steps=10), 2)
-        >>> _ = env.reset(seed=0)
-        >>> sum(1 for _ in iter(lambda: env.step(env.action_space.sample())[3], True))  # 10 steps / 2
-        4
-    """
-
-    def __init__(self, env: gym.Env[Any, Any], repeat: int) -> None:
-        if repeat < 1:
-            raise ValueError(f"`action_repeat` must be >= 1, got {repeat}")
-        super().__init__(env)
-        self.repeat = repeat
-
-    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        total = 0.0
-        for _ in range(self.repeat):
-            observation, reward, terminated, truncated, info = self.env.step(action)
-            total += float(reward)
-            if terminated or truncated:
-                break
-        return observation, total, terminated, truncated, info
 
 
 class RandomVariation(gym.Wrapper[Any, Any, Any, Any]):

@@ -36,7 +36,7 @@ from koi_sb3.features import Featurizer, Standardizer
 if TYPE_CHECKING:
     from koi_sb3.config import TrainConfig
 
-__all__ = ["EVALUATION_SEED_OFFSET", "SeedFirstReset", "SuccessInfo", "Suite"]
+__all__ = ["EVALUATION_SEED_OFFSET", "ActionRepeat", "SeedFirstReset", "SuccessInfo", "Suite"]
 
 EVALUATION_SEED_OFFSET = 10_000  # evaluation envs draw their starts apart from training's
 
@@ -143,3 +143,32 @@ class SeedFirstReset(gym.Wrapper[Any, Any, Any, Any]):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         seed, self.first_seed = (self.first_seed if seed is None else seed), None
         return self.env.reset(seed=seed, options=options)
+
+
+class ActionRepeat(gym.Wrapper[Any, Any, Any, Any]):
+    """Repeat each agent action ``repeat`` times (the public code's action repeat 2).
+
+    Rewards are summed; the episode ends early if the simulator terminates or truncates;
+    the observation and info are the last simulator step's (so success is read there).
+
+    Example:
+        >>> env = ActionRepeat(gym.make("Pendulum-v1", max_episode_steps=10), 2)
+        >>> _ = env.reset(seed=0)
+        >>> sum(1 for _ in iter(lambda: env.step(env.action_space.sample())[3], True))  # 10 steps / 2
+        4
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], repeat: int) -> None:
+        if repeat < 1:
+            raise ValueError(f"`action_repeat` must be >= 1, got {repeat}")
+        super().__init__(env)
+        self.repeat = repeat
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        total = 0.0
+        for _ in range(self.repeat):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            total += float(reward)
+            if terminated or truncated:
+                break
+        return observation, total, terminated, truncated, info

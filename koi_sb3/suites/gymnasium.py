@@ -24,8 +24,7 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 from gymnasium.wrappers import TimeLimit
 
-from koi_sb3.metaworld_env import ActionRepeat
-from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, SeedFirstReset, SuccessInfo, Suite
+from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, ActionRepeat, SeedFirstReset, SuccessInfo, Suite
 
 if TYPE_CHECKING:
     from koi_sb3.config import TrainConfig
