@@ -38,6 +38,7 @@ from koi_sb3.demos import load_demos  # noqa: E402
 from koi_sb3.keystates import load_key_states  # noqa: E402
 from koi_sb3.pipeline import build_training_env, key_states_for, make_task_env  # noqa: E402
 from koi_sb3.run_dir import load_run_config  # noqa: E402
+from koi_sb3.wrapper import KOIRewardWrapper  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -91,6 +92,7 @@ def separation(run_dir: Path, episodes: int, noise: float, policy: str) -> dict[
                             "auc": auc(env_returns[success], env_returns[~success])}
     for name, key_states in rewards.items():
         wrapper = build_training_env(config, demos, key_states, reward_scale=scale)
+        assert isinstance(wrapper, KOIRewardWrapper)  # state observations: the env computes the rewards
         returns = np.array([float(wrapper.episode_rewards(states)["rewards"].sum()) for states, _, _ in episodes_])
         wrapper.close()
         record[name] = {"mean_success": _mean(returns[success]), "mean_failure": _mean(returns[~success]),

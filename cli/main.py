@@ -219,6 +219,8 @@ def collect(
     frames: Annotated[bool, typer.Option(help="With --env --policy: store 84x84 renders (for --semantic vlm or "
                                          "uvd on frames, and flow motion).")] = False,
     task_seed: Annotated[int, typer.Option(help=HELP["task_seed"])] = 0,
+    image_size: Annotated[int, typer.Option(help="Side of the Meta-World expert's frames in pixels: the training "
+                                            "run's image_size for --obs pixels (the paper's 84).")] = 84,
     max_steps: Annotated[int, typer.Option(help="Step limit of a Meta-World expert episode (cut at success + "
                                            "margin).")] = 500,
     success_margin: Annotated[int, typer.Option(help="Steps kept after the first success (Meta-World).")] = 10,
@@ -246,7 +248,9 @@ def collect(
                          "--minari DATASET")
     else:
         source = f"policy {policy}"
-    values: dict[str, Any] = {"task_seed": task_seed}
+    if image_size < 8:
+        raise ValueError(f"--image-size must be at least 8 pixels, got {image_size}")
+    values: dict[str, Any] = {"task_seed": task_seed, "image_size": image_size}
     if action_repeat is not None:
         values["action_repeat"] = action_repeat
     if max_episode_steps is not None:
@@ -288,7 +292,8 @@ def _metaworld_demos(config: TrainConfig, episodes: int, path: Path, max_steps: 
     from koi_sb3.suites.metaworld import collect_expert_demos
 
     return collect_expert_demos(config.task, episodes, path, task_seed=config.task_seed, max_steps=max_steps,
-                                success_margin=success_margin, action_repeat=config.action_repeat)
+                                success_margin=success_margin, action_repeat=config.action_repeat,
+                                image_size=config.image_size)
 
 
 def _policy_demos(config: TrainConfig, policy: str, episodes: int, all_episodes: bool, frames: bool) -> Any:
@@ -416,6 +421,9 @@ def train(
     = None,
     paper_network: Annotated[bool, typer.Option(help="Use the paper's 1024-unit layers (about 5x slower).")]
     = False,
+    obs: Annotated[str, typer.Option(help="state | pixels (the paper's 84x84 frames, a stack of 3, DrQ-v2 encoder, "
+                                     "OT on the learner's features) | pixels+state (a Dict of both). Pixel runs "
+                                     "need demos with frames (`koi-sb3 collect` records them).")] = "state",
     setting: Annotated[list[str] | None, typer.Option("--set", help="KEY=VALUE for any other config field "
                                                       "(see `--dry-run` for all of them).")] = None,
     dry_run: Annotated[bool, typer.Option(help="Print the resolved config (suite included) as JSON and exit.")]
@@ -442,7 +450,7 @@ def train(
         steps=20_000 if steps is None else steps, seed=seed, demos=str(demos) if demos else None,
         semantic=semantic, semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags),
         motion=motion, marginal=marginal, vlm_model=model, vlm_base_url=base_url,
-        vlm_subgoals=parse_subgoals(subgoals), net_arch=(1024, 1024) if paper_network else (256, 256),
+        vlm_subgoals=parse_subgoals(subgoals), net_arch=(1024, 1024) if paper_network else (256, 256), obs=obs,
         **{key: value for key, value in given.items() if value is not None}, keep_replay_buffer=keep_buffer,
     )
     overrides = dict(parse_setting(s) for s in setting or [])

@@ -13,6 +13,10 @@ What changes from :class:`stable_baselines3.DDPG`, and why:
 * :meth:`KOIDDPG.pretrain_bc` fits the actor to the demos before ``learn``.
 * ``bc_proposals`` (IBRL, not in the paper): the frozen BC policy proposes an action
   beside the actor's when acting, evaluating and bootstrapping, and the critic picks.
+* Pixel observations (``"CnnPolicy"`` / ``"MultiInputPolicy"``: :class:`koi_sb3.encoders.DrQPolicy`):
+  a frame-once replay buffer (:class:`koi_sb3.pixel_buffer.FrameStackReplayBuffer`), DrQ's
+  random shifts of every batch, and OT rewards on the learner's own features
+  (``learned_reward``: :class:`koi_sb3.learned_rewards.LearnedOTReward`).
 
 Example:
     >>> import gymnasium as gym, numpy as np
@@ -39,7 +43,7 @@ from gymnasium import spaces
 from stable_baselines3 import DDPG
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
-from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.utils import obs_as_tensor, polyak_update
 from torch.nn import functional as F
 
 from koi_sb3.buffers import EpisodeRewardReplayBuffer
@@ -53,11 +57,16 @@ from koi_sb3.choices import (
     check_choice,
 )
 from koi_sb3.demos import Demonstration
+from koi_sb3.encoders import DrQPolicy, is_pixel_space
 from koi_sb3.episode_rewards import REWARD_INFO_KEY, EpisodeRewards
+from koi_sb3.learned_rewards import LearnedOTReward, unflatten_observations
 from koi_sb3.networks import KOIPolicy
+from koi_sb3.pixel_buffer import FrameStackReplayBuffer
+from koi_sb3.pixels import PIXELS_KEY, random_shift
 from koi_sb3.precision import autocast, resolve_precision
 
-__all__ = ["BC_WEIGHT_MODES", "KOIDDPG", "concatenate_samples", "discounted_returns", "straight_through_clamp"]
+__all__ = ["BC_WEIGHT_MODES", "KOIDDPG", "concatenate_observations", "concatenate_samples", "discounted_returns",
+           "straight_through_clamp"]
 
 SelfKOIDDPG = TypeVar("SelfKOIDDPG", bound="KOIDDPG")
 
@@ -81,6 +90,17 @@ def concatenate_samples(first: ReplayBufferSamples, second: ReplayBufferSamples)
     """Two batches of transitions as one, row-wise (fields that are None in either stay None)."""
     fields: Any = (None if a is None or b is None else th.cat([a, b]) for a, b in zip(first, second, strict=True))
     return ReplayBufferSamples(*fields)
+
+
+def concatenate_observations(first: Any, second: Any) -> Any:
+    """Two observation batches as one (tensors, or dicts of tensors with the same keys)."""
+    if isinstance(first, dict):
+        return {key: th.cat([first[key].float(), second[key].float()]) for key in first}
+    return th.cat([first.float(), second.float()])
+
+
+def _batch_size(observations: Any) -> int:
+    return int(next(iter(observations.values())).shape[0] if isinstance(observations, dict) else observations.shape[0])
 
 
 def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
@@ -148,7 +168,12 @@ class KOIDDPG(DDPG):
             :mod:`koi_sb3.precision`); ``resolved_precision`` says which one runs.
         success_bonus: added to each step's reward in a successful episode.
         reward_info_key: the info key with the episode's rewards (see the buffer); None
-            lets the learner write rewards itself.
+            lets the learner write rewards itself (``learned_reward``).
+        learned_reward: OT rewards on the learner's own features, computed when each episode
+            ends (pixels; :class:`koi_sb3.learned_rewards.LearnedOTReward`); the env then needs
+            no reward wrapper, and ``reward_info_key`` is ignored.
+        augmentation_pad: DrQ's random shift (pixels) of every batch's observations and next
+            observations, and of BC's demo batches; 0 turns it off. Ignored for state observations.
         n_steps: n-step returns (3); ``model.n_steps``, computed by the replay buffer.
         Other arguments: as in SB3's DDPG, with the paper's defaults (lr 1e-4, buffer
         150000, batch 256, tau 0.01, gamma 0.99, an update every 2 env steps).
@@ -158,7 +183,8 @@ class KOIDDPG(DDPG):
         (``optimizer_kwargs={"fused": True}``) unless ``policy_kwargs`` names another optimizer.
     """
 
-    policy_aliases = {**DDPG.policy_aliases, "MlpPolicy": KOIPolicy}  # noqa: RUF012 (SB3's convention)
+    policy_aliases = {**DDPG.policy_aliases, "MlpPolicy": KOIPolicy,  # noqa: RUF012 (SB3's convention)
+                      "CnnPolicy": DrQPolicy, "MultiInputPolicy": DrQPolicy}
 
     def __init__(
         self,
@@ -184,6 +210,8 @@ class KOIDDPG(DDPG):
         precision: Precision = "fp32",
         success_bonus: float = 0.0,
         reward_info_key: str | None = REWARD_INFO_KEY,
+        learned_reward: LearnedOTReward | None = None,
+        augmentation_pad: int = 4,
         learning_rate: float | Schedule = 1e-4,
         buffer_size: int = 150_000,
         learning_starts: int = 1000,
@@ -219,6 +247,13 @@ class KOIDDPG(DDPG):
         check_choice("precision", precision, PRECISIONS)
         if diagnostics_every < 0:
             raise ValueError(f"`diagnostics_every` must be >= 0, got {diagnostics_every}")
+        if augmentation_pad < 0:
+            raise ValueError(f"`augmentation_pad` must be >= 0, got {augmentation_pad}")
+        if learned_reward is not None:
+            if demo_batch_fraction > 0:
+                raise ValueError("`demo_batch_fraction` > 0 needs the reward wrapper's demo rewards; a learned "
+                                 "reward (pixels) has none: set it to 0")
+            reward_info_key = None
         policy_kwargs = {"net_arch": [256, 256], "n_critics": 2, **(policy_kwargs or {})}
         if policy_kwargs.get("optimizer_class", th.optim.Adam) is th.optim.Adam:
             # Adam's fused kernel: the same update, 2.5x (256-unit layers) to 5x (1024) faster on a CPU.
@@ -250,6 +285,8 @@ class KOIDDPG(DDPG):
         self.bc_on_replay = bc_on_replay
         self.bc_proposals = bc_proposals
         self.precision = precision
+        self.learned_reward = learned_reward
+        self.augmentation_pad = augmentation_pad
         self._demo_transitions: ReplayBufferSamples | None = None
         self._demo_transitions_scale: float | None = None
         self._pending_demos = list(demos)
@@ -270,6 +307,9 @@ class KOIDDPG(DDPG):
         # n_steps > 1 in _setup_model as a request for its own n-step buffer, so it sees 1 there.
         n_steps = self.replay_buffer_kwargs["n_steps"]
         self.n_steps = 1
+        self.pixels = is_pixel_space(self.observation_space)
+        if self.pixels and self.replay_buffer_class is EpisodeRewardReplayBuffer:
+            self.replay_buffer_class = FrameStackReplayBuffer
         super()._setup_model()
         self.n_steps = n_steps
         self.resolved_precision = resolve_precision(self.precision, self.device)
@@ -282,7 +322,7 @@ class KOIDDPG(DDPG):
         self.bc_actor = copy.deepcopy(self.actor)
         self.bc_actor.requires_grad_(False)
         self.bc_actor.set_training_mode(False)
-        obs_dim = int(np.prod(self.observation_space.shape or (0,)))
+        obs_dim = spaces.flatdim(self.observation_space)
         act_dim = int(np.prod(self.action_space.shape))
         self.demo_observations = th.zeros((0, obs_dim), device=self.device)
         self.demo_states = th.zeros((0, obs_dim), device=self.device)  # every state, the last ones too
@@ -295,10 +335,26 @@ class KOIDDPG(DDPG):
         self._pending_demos = []
         self._shared_scale: float | None = None
         self._share_reward_scale()  # a loaded model's saved scale reaches a fresh env and buffer
+        if getattr(self, "learned_reward", None) is not None:
+            self.set_learned_reward(self.learned_reward)
+
+    def set_learned_reward(self, reward: LearnedOTReward | None) -> None:
+        """Compute rewards with ``reward`` from now on (a loaded model needs it set again: it is not saved)."""
+        self.learned_reward = reward
+        if reward is None:
+            return
+        self.replay_buffer_kwargs["info_key"] = None
+        if isinstance(getattr(self, "replay_buffer", None), EpisodeRewardReplayBuffer):
+            self.replay_buffer.info_key = None  # type: ignore[union-attr]
+        saved = self._reward_scale()
+        if saved is not None and reward.scaler.scale is None:
+            reward.scaler.scale = saved
+        reward.attach(self.policy, self.num_timesteps)
 
     def _excluded_save_params(self) -> list[str]:
         # Demos and the BC actor travel as torch state (below), never inside the pickled data.
         return [*super()._excluded_save_params(), "bc_actor", "demo_observations", "demo_actions", "demo_states",
+                "learned_reward",
                 "_pending_demos", "ot_episode_rewards", "chosen_demos", "_demo_transitions",
                 "_demo_transitions_scale", "_shared_scale"]
 
@@ -343,6 +399,8 @@ class KOIDDPG(DDPG):
             raise ValueError(f"`steps` must be >= 0 and `batch_size` >= 1, got {steps} and {batch_size}")
         optimizer = th.optim.Adam(self.actor.parameters(), lr=learning_rate, fused=True)
         self.actor.set_training_mode(True)
+        if isinstance(self.policy, DrQPolicy):
+            self.policy.encoder_trained_by_actor(True)  # the public code's BC trains the encoder too
         losses: list[float] = []
         iterator: Any = range(steps)
         if progress_bar:
@@ -352,7 +410,7 @@ class KOIDDPG(DDPG):
         for step in iterator:
             index = th.randint(len(self.demo_observations), (batch_size,), device=self.device)
             with self._autocast():
-                predictions = self.actor(self.demo_observations[index])
+                predictions = self.actor(self._augment(self._structured(self.demo_observations[index])))
             loss = F.mse_loss(predictions.float(), self.demo_actions[index])
             optimizer.zero_grad()
             loss.backward()
@@ -363,21 +421,39 @@ class KOIDDPG(DDPG):
                 self.logger.record("bc/step", step + 1)
                 self.logger.dump(step + 1)
         self.actor.set_training_mode(False)
+        if isinstance(self.policy, DrQPolicy):
+            self.policy.encoder_trained_by_actor(False)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.bc_actor.load_state_dict(self.actor.state_dict())
         self._forget_bc_actions()
+        if self.learned_reward is not None:
+            self.learned_reward.refresh(self.policy, self.num_timesteps)  # the reward features of the BC encoder
         return losses
 
     def demo_mse(self) -> float:
         """Mean squared error of the actor on the demos' (scaled) actions."""
         with th.no_grad():
-            return float(F.mse_loss(self.actor(self.demo_observations), self.demo_actions))
+            predictions = th.cat([self.actor(self._structured(self.demo_observations[start:start + 256]))
+                                  for start in range(0, len(self.demo_observations), 256)])
+            return float(F.mse_loss(predictions, self.demo_actions))
 
     # ---- the actor loss ---------------------------------------------------------------------------
 
     def _autocast(self) -> Any:
         """bf16 autocast for forward passes when ``resolved_precision`` is bf16 (a no-op context otherwise)."""
         return autocast(self.device, getattr(self, "resolved_precision", "fp32"))
+
+    def _structured(self, flat: th.Tensor) -> Any:
+        """Flattened observation rows (demos are kept so) in the observation space's shape (a dict for Dict)."""
+        return unflatten_observations(flat, self.observation_space)
+
+    def _augment(self, observations: Any) -> Any:
+        """DrQ's random shift of the images in a batch (pixels only)."""
+        if not self.pixels or self.augmentation_pad == 0:
+            return observations
+        if isinstance(observations, dict):
+            return {**observations, PIXELS_KEY: random_shift(observations[PIXELS_KEY], self.augmentation_pad)}
+        return random_shift(observations, self.augmentation_pad)
 
     def _q(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """``min`` over the Q heads (the public code's actor and Q-filter use the min), ``(B, 1)``."""
@@ -409,7 +485,7 @@ class KOIDDPG(DDPG):
         ``"gaussian-nll"`` (public code): ``-log N(a_d; pi(s_d), std^2)`` summed over action
         dims, with the exploration std; ``"norm"`` (the paper's formula): ``||a_d - pi(s_d)||``.
         """
-        return self._bc_loss_of(demo_actions - self.actor(demo_observations))
+        return self._bc_loss_of(demo_actions - self.actor(self._structured(demo_observations)))
 
     def _bc_loss_of(self, error: th.Tensor, weights: th.Tensor | None = None) -> th.Tensor:
         if self.bc_loss_form == "norm":
@@ -430,14 +506,15 @@ class KOIDDPG(DDPG):
         batch is as large as the replay batch, drawn with replacement. ``bc_actions``:
         ``pi_bc(s)`` for the Q-filter, if known.
         """
-        batch = observations.shape[0]
+        batch = _batch_size(observations)
         use_bc = self.bc_weight_mode != "off" and self.bc_alpha > 0 and len(self.demo_observations) > 0
         if use_bc:
             # A demo row drawn k times counts k times, but goes through the actor once: a demo of
             # 100 steps costs 100 rows, not 256. One actor forward serves both batches.
             index = th.randint(len(self.demo_observations), (batch,), device=self.device)
             demo_rows, counts = th.unique(index, return_counts=True)
-            outputs = self.actor(th.cat([observations, self.demo_observations[demo_rows]])).float()
+            demo_observations = self._structured(self.demo_observations[demo_rows])
+            outputs = self.actor(concatenate_observations(observations, demo_observations)).float()
             actions, demo_predictions = outputs[:batch], outputs[batch:]
         else:
             actions = self.actor(observations).float()
@@ -532,6 +609,9 @@ class KOIDDPG(DDPG):
             if demo_data is not None:
                 replay_data = concatenate_samples(replay_data, demo_data)
                 bc_actions = None if bc_actions is None else th.cat([bc_actions, self._demo_bc_actions(demo_data)])
+            if self.pixels:
+                replay_data = replay_data._replace(observations=self._augment(replay_data.observations),
+                                                   next_observations=self._augment(replay_data.next_observations))
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
             with th.no_grad(), self._autocast():
                 next_q_values = self.next_values(replay_data.next_observations)
@@ -612,21 +692,34 @@ class KOIDDPG(DDPG):
             columns = np.full(len(episode.rows), episode.env_index)
             rewards = self.replay_buffer.rewards[episode.rows, columns].astype(np.float64)
             returns.append(discounted_returns(rewards, self.gamma))
-            observations.append(self.replay_buffer.observations[episode.rows, columns])
+            observations.append((episode.rows, columns))
             actions.append(self.replay_buffer.actions[episode.rows, columns])
-        obs = th.as_tensor(np.concatenate(observations), dtype=th.float32, device=self.device)
+        rows = np.concatenate([r for r, _ in observations])
+        columns = np.concatenate([c for _, c in observations])
         taken = th.as_tensor(np.concatenate(actions), dtype=th.float32, device=self.device)
+        parts: dict[str, list[th.Tensor]] = {"policy": [], "bc": [], "q_data": [], "q_policy": [], "q_bc": []}
         with th.no_grad():
-            policy_actions, bc_actions = self.actor(obs), self.bc_actor(obs)
-            q_data = self._q(obs, taken)
-            q_policy = self._q(obs, policy_actions)
-            q_bc = self._q(obs, bc_actions)
+            for start in range(0, len(rows), 256):  # chunks: pixel observations are large
+                obs = self._observations_tensor(self.replay_buffer.observations_at(rows[start:start + 256],
+                                                                                   columns[start:start + 256]))
+                policy_actions, bc_actions = self.actor(obs), self.bc_actor(obs)
+                parts["policy"].append(policy_actions)
+                parts["bc"].append(bc_actions)
+                parts["q_data"].append(self._q(obs, taken[start:start + 256]))
+                parts["q_policy"].append(self._q(obs, policy_actions))
+                parts["q_bc"].append(self._q(obs, bc_actions))
+        policy_actions, bc_actions, q_data, q_policy, q_bc = (th.cat(parts[k]) for k in
+                                                              ("policy", "bc", "q_data", "q_policy", "q_bc"))
         mc_return = float(np.concatenate(returns).mean())
         stats.update(q_data=float(q_data.mean()), mc_return=mc_return, overestimation=float(q_data.mean()) - mc_return,
                      q_policy=float(q_policy.mean()), q_bc=float(q_bc.mean()),
                      frac_policy_preferred=float((q_policy > q_bc).float().mean()),
                      policy_shift=float(th.linalg.vector_norm(policy_actions - bc_actions, dim=1).mean()))
         return stats
+
+    def run_reward_scale(self) -> float | None:
+        """The run's OT reward scale (fixed by its first episode), or None before that episode has ended."""
+        return self._reward_scale()
 
     def _reward_scale(self) -> float | None:
         """The run's OT reward scale: the replay buffer's, else the (first) env wrapper's, else a loaded one."""
@@ -675,6 +768,9 @@ class KOIDDPG(DDPG):
         scale = self._reward_scale()
         if scale is None:
             return None
+        if self.learned_reward is not None:
+            raise ValueError("`demo_batch_fraction` > 0 needs the reward wrapper's demo rewards; a learned reward "
+                             "(pixels) has none")
         if self._demo_transitions is None or self._demo_transitions_scale != scale:
             self._demo_transitions = self._build_demo_transitions()
             self._demo_transitions_scale = scale
@@ -728,11 +824,15 @@ class KOIDDPG(DDPG):
             return None
         assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
 
-        def bc_actions_of(observations: np.ndarray) -> np.ndarray:
+        def bc_actions_of(observations: Any) -> np.ndarray:
             with th.no_grad():
-                return self.bc_actor(th.as_tensor(observations, device=self.device)).cpu().numpy()
+                return self.bc_actor(self._observations_tensor(observations)).cpu().numpy()
 
         return th.as_tensor(self.replay_buffer.cached_actions(rows, env_indices, bc_actions_of), device=self.device)
+
+    def _observations_tensor(self, observations: Any) -> Any:
+        """Stored observations (an array, or a dict of them) as tensors on the model's device."""
+        return obs_as_tensor(observations, self.device)
 
     def _forget_bc_actions(self) -> None:
         buffer = getattr(self, "replay_buffer", None)
@@ -765,8 +865,25 @@ class KOIDDPG(DDPG):
     def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray,
                           dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        if self.learned_reward is not None:
+            self._reward_finished_episodes(replay_buffer)
         if dones.any():
             self._share_reward_scale()  # the first finished episode has just fixed the run's scale
+
+    def _reward_finished_episodes(self, replay_buffer: EpisodeRewardReplayBuffer) -> None:
+        """Write the learned OT rewards of the episodes that have just ended (``learned_reward``)."""
+        reward = self.learned_reward
+        assert reward is not None
+        reward.maybe_refresh(self.policy, self.num_timesteps)
+        for episode in replay_buffer.pop_finished_episodes():
+            columns = np.full(len(episode.rows), episode.env_index)
+            reached = self._observations_tensor(replay_buffer.next_observations_at(episode.rows, columns))
+            payload = reward.episode_rewards(reached)
+            if replay_buffer.reward_scale is None:
+                replay_buffer.reward_scale = payload["scale"]
+            replay_buffer.write_episode_rewards(episode, payload["rewards"])
+            self.ot_episode_rewards.append(float(np.sum(payload["rewards"])))
+            self.chosen_demos.append(int(payload.get("demo_index", 0)))
 
     def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
         super()._update_info_buffer(infos, dones)

@@ -98,6 +98,10 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             raise ValueError(f"`n_steps` must be >= 1, got {n_steps}")
         super().__init__(buffer_size, observation_space, action_space, device, n_envs,
                          handle_timeout_termination=handle_timeout_termination)
+        self._init_episode_bookkeeping(n_steps, gamma, info_key, success_bonus)
+
+    def _init_episode_bookkeeping(self, n_steps: int, gamma: float, info_key: str | None,
+                                  success_bonus: float) -> None:
         self.n_steps = n_steps
         self.gamma = gamma
         self.info_key = info_key
@@ -142,13 +146,26 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
                     f"an episode of env {env_index} is longer than the buffer ({self.buffer_size} rows): "
                     "its first steps would be overwritten before its rewards arrive; raise `buffer_size`"
                 )
-        super().add(obs, next_obs, action, reward, done, infos)
+        self._write(obs, next_obs, action, reward, done, infos)
         self.ready[row] = False
         self._cache_valid[row] = False
         for env_index in range(self.n_envs):
             self._open_rows[env_index].append(row)
             if done[env_index]:
                 self._close_episode(env_index, infos[env_index])
+
+    def _write(self, obs: Any, next_obs: Any, action: np.ndarray, reward: np.ndarray, done: np.ndarray,
+               infos: list[dict[str, Any]]) -> None:
+        """Store one row of transitions and advance ``pos`` (SB3's ``add``)."""
+        super().add(obs, next_obs, action, reward, done, infos)
+
+    def observations_at(self, rows: np.ndarray, env_indices: np.ndarray) -> Any:
+        """The stored observations at these slots, ``(B, *obs_shape)`` (a dict of them for Dict spaces)."""
+        return self.observations[rows, env_indices]
+
+    def next_observations_at(self, rows: np.ndarray, env_indices: np.ndarray) -> Any:
+        """The observations that followed these slots' actions, as :meth:`observations_at`."""
+        return self.next_observations[rows, env_indices]
 
     def _close_episode(self, env_index: int, info: dict[str, Any]) -> None:
         episode = FinishedEpisode(env_index, np.asarray(self._open_rows[env_index], dtype=np.int64),
@@ -221,7 +238,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         self.clear_cached_actions()
 
     def cached_actions(self, rows: np.ndarray, env_indices: np.ndarray,
-                       compute: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+                       compute: Callable[[Any], np.ndarray]) -> np.ndarray:
         """``(B, action_dim)`` values of a fixed function of the observation at these slots.
 
         ``compute`` maps ``(k, *obs_shape)`` stored observations to ``(k, action_dim)``; it
@@ -237,7 +254,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         if missing.any():
             # Slots drawn twice in one batch are computed twice; that is rare and harmless.
             new_rows, new_envs = rows[missing], env_indices[missing]
-            values = np.asarray(compute(self.observations[new_rows, new_envs]), dtype=np.float32)
+            values = np.asarray(compute(self.observations_at(new_rows, new_envs)), dtype=np.float32)
             self._cached_actions[new_rows, new_envs] = values.reshape(len(new_rows), -1)
             self._cache_valid[new_rows, new_envs] = True
         return self._cached_actions[rows, env_indices]
@@ -296,14 +313,18 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         discounts = (self.gamma ** (last + 1)).astype(np.float32)[:, None]
         last_rows = (batch_inds + last) % self.buffer_size
         dones = self.dones[last_rows, env_indices] * (1.0 - self.timeouts[last_rows, env_indices])
-        observations = self._normalize_obs(self.observations[batch_inds, env_indices], env)
-        next_observations = self._normalize_obs(self.next_observations[last_rows, env_indices], env)
-        assert isinstance(observations, np.ndarray) and isinstance(next_observations, np.ndarray)
+        observations = self._normalize_obs(self.observations_at(batch_inds, env_indices), env)
+        next_observations = self._normalize_obs(self.next_observations_at(last_rows, env_indices), env)
         return ReplayBufferSamples(
-            observations=self.to_torch(observations),
+            observations=self._observations_to_torch(observations),
             actions=self.to_torch(self.actions[batch_inds, env_indices]),
-            next_observations=self.to_torch(next_observations),
+            next_observations=self._observations_to_torch(next_observations),
             dones=self.to_torch(dones[:, None].astype(np.float32)),
             rewards=self.to_torch(returns.astype(np.float32)),
             discounts=self.to_torch(discounts),
         )
+
+    def _observations_to_torch(self, observations: Any) -> Any:
+        if isinstance(observations, dict):
+            return {key: self.to_torch(value) for key, value in observations.items()}
+        return self.to_torch(observations)

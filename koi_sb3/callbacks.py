@@ -14,7 +14,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from koi_sb3.evaluation import record_evaluation
 from koi_sb3.run_dir import save_checkpoint
-from koi_sb3.wrapper import KOIRewardWrapper
 
 __all__ = ["AtMultiplesOf", "Checkpointer", "PeriodicEvaluation", "ProgressCallback"]
 
@@ -56,12 +55,12 @@ class PeriodicEvaluation(AtMultiplesOf):
 class Checkpointer(AtMultiplesOf):
     """Saves model, replay buffer and reward scale every ``every`` steps (atomically)."""
 
-    def __init__(self, run_dir: Path, every: int, wrapper: KOIRewardWrapper) -> None:
+    def __init__(self, run_dir: Path, every: int) -> None:
         super().__init__(every)
-        self.run_dir, self.wrapper = run_dir, wrapper
+        self.run_dir = run_dir
 
     def fire(self) -> None:
-        save_checkpoint(self.model, self.run_dir, self.wrapper)
+        save_checkpoint(self.model, self.run_dir)
 
 
 class ProgressCallback(BaseCallback):

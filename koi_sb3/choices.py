@@ -18,8 +18,9 @@ from typing import Any, Literal, get_args
 
 __all__ = [
     "BC_LOSS_FORMS", "BC_WEIGHT_MODES", "FEATURES", "MARGINAL_PRESETS", "MOTION_SOURCES", "NETWORKS",
-    "OBSERVATION_MODES", "PRECISIONS", "SEMANTIC_SOURCES", "BCLossForm", "BCWeightMode", "Features", "MarginalPreset",
-    "MotionSource", "NetShape", "ObservationMode", "Precision", "SemanticSourceName", "check_choice",
+    "OBSERVATION_MODES", "PIXEL_REWARD_FEATURES", "PRECISIONS", "SEMANTIC_SOURCES", "BCLossForm", "BCWeightMode",
+    "Features", "MarginalPreset", "MotionSource", "NetShape", "ObservationMode", "PixelRewardFeatures", "Precision",
+    "SemanticSourceName", "check_choice",
 ]
 
 BCWeightMode = Literal["qfilter", "constant", "linear", "off"]
@@ -29,7 +30,8 @@ MotionSource = Literal["flow", "uniform", "state", "none"]
 MarginalPreset = Literal["public-code", "paper"]
 SemanticSourceName = Literal["info", "manual", "uniform", "uvd", "vlm"]
 Features = Literal["relative", "standardized", "raw"]
-ObservationMode = Literal["state"]
+ObservationMode = Literal["state", "pixels", "pixels+state"]
+PixelRewardFeatures = Literal["target-encoder", "random-encoder", "raw"]
 NetShape = Literal["sb3", "public-code"]
 
 BC_WEIGHT_MODES: tuple[BCWeightMode, ...] = get_args(BCWeightMode)
@@ -41,6 +43,7 @@ SEMANTIC_SOURCES: tuple[SemanticSourceName, ...] = get_args(SemanticSourceName)
 FEATURES: tuple[Features, ...] = get_args(Features)
 OBSERVATION_MODES: tuple[ObservationMode, ...] = get_args(ObservationMode)
 NETWORKS: tuple[NetShape, ...] = get_args(NetShape)
+PIXEL_REWARD_FEATURES: tuple[PixelRewardFeatures, ...] = get_args(PixelRewardFeatures)
 
 
 def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:

@@ -24,6 +24,7 @@ from koi_sb3.choices import (
     MOTION_SOURCES,
     NETWORKS,
     OBSERVATION_MODES,
+    PIXEL_REWARD_FEATURES,
     PRECISIONS,
     SEMANTIC_SOURCES,
     BCLossForm,
@@ -33,6 +34,7 @@ from koi_sb3.choices import (
     MotionSource,
     NetShape,
     ObservationMode,
+    PixelRewardFeatures,
     Precision,
     SemanticSourceName,
     check_choice,
@@ -83,7 +85,19 @@ class TrainConfig:
     success_key: str = "is_success"
     """The info key that says an episode succeeded (read at its last step; suite=gymnasium)."""
     obs: ObservationMode = "state"
-    """Observation mode: state (the env's own observation vector)."""
+    """Observation mode: state (the env's own observation vector) | pixels (the last frame_stack rendered frames,
+    channel-first uint8) | pixels+state (a Dict of both; the suite says which it has)."""
+    frame_stack: int = 3
+    """Frames per pixel observation (the paper's 3)."""
+    image_size: int = 84
+    """Side of the rendered frames in pixels (the paper's 84); demos for pixel runs are recorded at it."""
+    pixel_reward_features: PixelRewardFeatures = "target-encoder"
+    """What the OT cost compares with pixel observations: target-encoder (a copy of the encoder and the actor's
+    trunk, refreshed every reward_refresh_steps: the public code) | random-encoder (fixed random weights) | raw."""
+    reward_refresh_steps: int = 10_000
+    """Env steps between refreshes of the target-encoder reward features (the public code's 10,000)."""
+    augmentation_pad: int = 4
+    """DrQ's random shift of pixel batches, in pixels (0 turns it off)."""
     method: str = "koi"
     """koi | rot (uniform marginal) | bc (no fine-tuning) | koi-no-mcm | koi-no-sdm | koi-no-both."""
     steps: int = 20_000
@@ -213,6 +227,9 @@ class TrainConfig:
         check_choice("protocol", self.protocol, tuple(PROTOCOLS))
         check_choice("net", self.net, NETWORKS)
         check_choice("obs", self.obs, OBSERVATION_MODES)
+        check_choice("pixel_reward_features", self.pixel_reward_features, PIXEL_REWARD_FEATURES)
+        if self.augmentation_pad < 0:
+            raise ValueError(f"`augmentation_pad` must be >= 0, got {self.augmentation_pad}")
         check_choice("bc_weight_mode", self.bc_weight_mode, BC_WEIGHT_MODES)
         check_choice("bc_loss_form", self.bc_loss_form, BC_LOSS_FORMS)
         check_choice("precision", self.precision, PRECISIONS)
@@ -234,7 +251,7 @@ class TrainConfig:
             raise ValueError("semantic=manual needs `semantic_indices` (0-based, one per subgoal)")
         for name in ("steps", "bc_steps", "eval_every", "eval_episodes", "checkpoint_every", "num_demos",
                      "batch_size", "buffer_size", "train_freq", "n_steps", "action_repeat",
-                     "gradient_steps"):
+                     "gradient_steps", "frame_stack", "image_size", "reward_refresh_steps"):
             minimum = 0 if name in ("steps", "bc_steps") else 1
             if getattr(self, name) < minimum:
                 raise ValueError(f"`{name}` must be >= {minimum}, got {getattr(self, name)}")

@@ -21,6 +21,7 @@ Example (the key states a method uses, on a small synthetic demo):
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 from collections.abc import Sequence
@@ -52,7 +53,9 @@ from koi_sb3.keystates import (
     compute_key_states,
     save_key_states,
 )
+from koi_sb3.learned_rewards import LearnedOTReward
 from koi_sb3.networks import policy_kwargs_for
+from koi_sb3.pixels import pixel_demos
 from koi_sb3.rewards import RewardScaler
 from koi_sb3.run_dir import (
     CHECKPOINT,
@@ -69,8 +72,8 @@ from koi_sb3.run_dir import (
 from koi_sb3.suites import Suite, get_suite
 from koi_sb3.wrapper import KOIRewardWrapper
 
-__all__ = ["TrainResult", "build_model", "build_training_env", "check_demos_fit", "collect_demos",
-           "key_states_for", "make_semantic_source", "make_task_env", "train"]
+__all__ = ["TrainResult", "build_learned_reward", "build_model", "build_training_env", "check_demos_fit",
+           "collect_demos", "key_states_for", "make_semantic_source", "make_task_env", "observation_demos", "train"]
 
 
 # ---- demonstrations and key states --------------------------------------------------------------
@@ -152,18 +155,49 @@ def make_task_env(config: TrainConfig, *, evaluation: bool = False) -> gym.Env[A
 
 
 def build_training_env(config: TrainConfig, demos: Sequence[Demonstration], key_states: Sequence[KeyStates],
-                       reward_scale: float | None = None) -> KOIRewardWrapper:
-    """The suite's env wrapped for OT rewards, as `train` uses it."""
+                       reward_scale: float | None = None) -> gym.Env[Any, Any]:
+    """The suite's env wrapped for OT rewards, as `train` uses it.
+
+    With pixel observations the env comes unwrapped: the learner computes the rewards on its
+    own features (:func:`build_learned_reward`).
+    """
     suite = get_suite(config.suite)
+    if config.obs != "state":
+        return suite.make_env(config)
     scaler = RewardScaler(target=config.reward_target, fixed_scale=reward_scale)
     return KOIRewardWrapper(suite.make_env(config), demos, [k.weights for k in key_states],
                             featurizer=suite.featurizer(config, demos), reward_scale=scaler)
 
 
-def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration]) -> KOIDDPG:
-    """The KOIDDPG learner of ``config`` on ``env``."""
+def observation_demos(config: TrainConfig, demos: Sequence[Demonstration],
+                      observation_space: gym.spaces.Space[Any]) -> list[Demonstration]:
+    """The demos with the env's observations: as recorded for ``obs=state``, stacked frames for pixels."""
+    if config.obs == "state":
+        return list(demos)
+    return pixel_demos(demos, observation_space, config.frame_stack)
+
+
+def build_learned_reward(config: TrainConfig, demos: Sequence[Demonstration], key_states: Sequence[KeyStates],
+                         observation_space: gym.spaces.Space[Any]) -> LearnedOTReward | None:
+    """The learner's OT reward of a pixel run (None for state observations, whose env computes them)."""
+    if config.obs == "state":
+        return None
+    pixel = observation_demos(config, demos, observation_space)
+    return LearnedOTReward([d.observations for d in pixel], observation_space, [k.weights for k in key_states],
+                           features=config.pixel_reward_features, refresh_every=config.reward_refresh_steps,
+                           reward_target=config.reward_target, seed=config.seed)
+
+
+def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration],
+                key_states: Sequence[KeyStates] = ()) -> KOIDDPG:
+    """The KOIDDPG learner of ``config`` on ``env`` (``key_states``: the marginals of a pixel run's reward)."""
+    policy = {"state": "MlpPolicy", "pixels": "CnnPolicy", "pixels+state": "MultiInputPolicy"}[config.obs]
+    if config.obs != "state" and not key_states:
+        key_states = key_states_for(config, demos)
     return KOIDDPG(
-        "MlpPolicy", env, demos=demos, bc_weight_mode=config.bc_weight_mode, bc_alpha=config.bc_alpha,
+        policy, env, demos=observation_demos(config, demos, env.observation_space),
+        learned_reward=build_learned_reward(config, demos, key_states, env.observation_space),
+        augmentation_pad=config.augmentation_pad, bc_weight_mode=config.bc_weight_mode, bc_alpha=config.bc_alpha,
         bc_loss_form=config.bc_loss_form, exploration_std=config.exploration_std,
         critic_warmup_steps=config.critic_warmup_steps, target_policy_noise=config.target_policy_noise,
         target_noise_clip=config.target_noise_clip, diagnostics_every=config.diagnostics_every,
@@ -211,44 +245,46 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
         torch.set_num_threads(config.torch_threads)
     demos, key_states = _load_run_inputs(run_dir, config) if resume else _start_run(run_dir, config)
     env = build_training_env(config, demos, key_states, read_state(run_dir).get("reward_scale"))
-    eval_env = functools.partial(make_task_env, config, evaluation=True)  # fresh each time: the same starts
-    evaluations = run_dir / "evaluations.csv"
-    on_result = None if progress is None else progress.evaluated
-    if resume:
-        model = _resumed_model(run_dir, config, env)
-        drop_evaluations_after(evaluations, model.num_timesteps)
-    else:
-        model = build_model(config, env, demos)
-        model.set_logger(make_logger(run_dir, 0))
-        model.pretrain_bc(config.bc_steps, config.bc_batch_size, config.bc_learning_rate,
-                          progress_bar=progress is not None)
-        record_evaluation(model, eval_env, config.eval_episodes, 0, evaluations, on_result)
-    if config.method == "bc":
-        # No fine-tuning: the BC policy is evaluated again at the step budget for the curves.
-        final = record_evaluation(model, eval_env, config.eval_episodes, config.steps, evaluations, on_result)
-        return TrainResult(run_dir, write_final_model(model, run_dir), final, interrupted=False)
+    with contextlib.closing(env):  # a rendering env holds a GL context: release it before exit
+        eval_env = functools.partial(make_task_env, config, evaluation=True)  # fresh each time: the same starts
+        evaluations = run_dir / "evaluations.csv"
+        on_result = None if progress is None else progress.evaluated
+        if resume:
+            model = _resumed_model(run_dir, config, env)
+            model.set_learned_reward(build_learned_reward(config, demos, key_states, env.observation_space))
+            drop_evaluations_after(evaluations, model.num_timesteps)
+        else:
+            model = build_model(config, env, demos, key_states)
+            model.set_logger(make_logger(run_dir, 0))
+            model.pretrain_bc(config.bc_steps, config.bc_batch_size, config.bc_learning_rate,
+                              progress_bar=progress is not None)
+            record_evaluation(model, eval_env, config.eval_episodes, 0, evaluations, on_result)
+        if config.method == "bc":
+            # No fine-tuning: the BC policy is evaluated again at the step budget for the curves.
+            final = record_evaluation(model, eval_env, config.eval_episodes, config.steps, evaluations, on_result)
+            return TrainResult(run_dir, write_final_model(model, run_dir), final, interrupted=False)
 
-    callbacks: list[BaseCallback] = [
-        PeriodicEvaluation(eval_env, config.eval_every, config.eval_episodes, evaluations, on_result),
-        Checkpointer(run_dir, config.checkpoint_every, env)]
-    if progress is not None:
-        progress.start(config.steps, model.num_timesteps)
-        callbacks.append(ProgressCallback(progress))
-    try:
-        if config.steps > model.num_timesteps:
-            model.learn(config.steps - model.num_timesteps, callback=CallbackList(callbacks),
-                        reset_num_timesteps=False, log_interval=4)
-    except KeyboardInterrupt:
-        save_checkpoint(model, run_dir, env)
-        return TrainResult(run_dir, None, None, interrupted=True)
-    last = last_evaluation(evaluations)
-    if model.num_timesteps % config.eval_every:  # the periodic evaluation did not land on the last step
-        last = record_evaluation(model, eval_env, config.eval_episodes, model.num_timesteps, evaluations, on_result)
-    save_checkpoint(model, run_dir, env)
-    if not config.keep_replay_buffer:
-        # The run is complete: nothing will resume it, and the buffer is most of its size on disk.
-        (run_dir / REPLAY_BUFFER).unlink(missing_ok=True)
-    return TrainResult(run_dir, write_final_model(model, run_dir), last, interrupted=False)
+        callbacks: list[BaseCallback] = [
+            PeriodicEvaluation(eval_env, config.eval_every, config.eval_episodes, evaluations, on_result),
+            Checkpointer(run_dir, config.checkpoint_every)]
+        if progress is not None:
+            progress.start(config.steps, model.num_timesteps)
+            callbacks.append(ProgressCallback(progress))
+        try:
+            if config.steps > model.num_timesteps:
+                model.learn(config.steps - model.num_timesteps, callback=CallbackList(callbacks),
+                            reset_num_timesteps=False, log_interval=4)
+        except KeyboardInterrupt:
+            save_checkpoint(model, run_dir)
+            return TrainResult(run_dir, None, None, interrupted=True)
+        last = last_evaluation(evaluations)
+        if model.num_timesteps % config.eval_every:  # the periodic evaluation did not land on the last step
+            last = record_evaluation(model, eval_env, config.eval_episodes, model.num_timesteps, evaluations, on_result)
+        save_checkpoint(model, run_dir)
+        if not config.keep_replay_buffer:
+            # The run is complete: nothing will resume it, and the buffer is most of its size on disk.
+            (run_dir / REPLAY_BUFFER).unlink(missing_ok=True)
+        return TrainResult(run_dir, write_final_model(model, run_dir), last, interrupted=False)
 
 
 def _config_to_resume(run_dir: Path, steps: int | None) -> TrainConfig:
@@ -289,7 +325,12 @@ def _start_run(run_dir: Path, config: TrainConfig) -> tuple[list[Demonstration],
 def _check_demos(suite: Suite, config: TrainConfig, demos: list[Demonstration], path: Path) -> list[Demonstration]:
     env = suite.make_env(config)
     try:
-        check_demos_fit(demos, env, f"{path} does not fit env {config.task!r}")
+        where = f"{path} does not fit env {config.task!r}"
+        try:
+            shaped = observation_demos(config, demos, env.observation_space)
+        except ValueError as error:
+            raise ValueError(f"{where} with obs={config.obs}: {error}") from None
+        check_demos_fit(shaped, env, where)
     finally:
         env.close()
     return demos
@@ -301,7 +342,7 @@ def _load_run_inputs(run_dir: Path, config: TrainConfig) -> tuple[list[Demonstra
     return demos, key_states_for(config, demos)
 
 
-def _resumed_model(run_dir: Path, config: TrainConfig, env: KOIRewardWrapper) -> KOIDDPG:
+def _resumed_model(run_dir: Path, config: TrainConfig, env: gym.Env[Any, Any]) -> KOIDDPG:
     model = KOIDDPG.load(run_dir / CHECKPOINT, env=env)
     if (run_dir / REPLAY_BUFFER).is_file():
         model.load_replay_buffer(run_dir / REPLAY_BUFFER)

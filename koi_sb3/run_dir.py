@@ -94,14 +94,14 @@ def read_state(run_dir: Path) -> dict[str, Any]:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def save_checkpoint(model: Any, run_dir: Path, wrapper: Any) -> Path:
-    """Write checkpoints/latest.zip, its replay buffer and state.json; return the model path."""
+def save_checkpoint(model: Any, run_dir: Path) -> Path:
+    """Write checkpoints/latest.zip, its replay buffer and state.json (with the run's reward scale)."""
     (run_dir / CHECKPOINT).parent.mkdir(exist_ok=True)
     with atomic_path(run_dir / CHECKPOINT) as temporary:
         model.save(temporary)
     with atomic_path(run_dir / REPLAY_BUFFER) as temporary:
         model.save_replay_buffer(temporary)
-    state = {"num_timesteps": model.num_timesteps, "reward_scale": wrapper.scaler.scale}
+    state = {"num_timesteps": model.num_timesteps, "reward_scale": model.run_reward_scale()}
     atomic_write_text(run_dir / STATE, json.dumps(state) + "\n")
     return run_dir / CHECKPOINT
 

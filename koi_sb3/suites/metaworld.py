@@ -24,12 +24,17 @@ import gymnasium as gym
 from koi_sb3.demos import Demonstration, save_demos
 from koi_sb3.features import Featurizer, RelativeMetaWorldFeatures
 from koi_sb3.metaworld_env import check_task, make_metaworld_env, record_expert_demo
+from koi_sb3.pixels import PixelObservation
 from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, Suite
 
 if TYPE_CHECKING:
     from koi_sb3.config import TrainConfig
 
-__all__ = ["TASK_FLAGS", "MetaWorldSuite", "collect_expert_demos"]
+__all__ = ["CAMERA", "TASK_FLAGS", "MetaWorldSuite", "collect_expert_demos"]
+
+# The camera of pixel observations and of demo frames. The paper does not name one; corner2 is
+# the camera of metaworld's own examples and shows every paper task's object (rendered upright).
+CAMERA = "corner2"
 
 # Simulator signals that mark subgoals of the paper's tasks for the offline "info" source.
 # (`grasp_success` is already true at the first step of most tasks, so it only marks bin-picking.)
@@ -48,6 +53,7 @@ class MetaWorldSuite(Suite):
 
     name = "metaworld"
     protocols = ("paper", "fixed-variation")
+    observation_modes = ("state", "pixels", "pixels+state")
     features = ("relative", "standardized", "raw")
     has_expert = True
 
@@ -63,15 +69,22 @@ class MetaWorldSuite(Suite):
         """The run's env. An evaluation env draws its variations apart from training's and cycles
         through all of them in a fixed shuffled order, so each evaluation of a run sees the same ones."""
         assert config.max_episode_steps is not None  # checked by `check`
-        return make_metaworld_env(config.task, config.task_seed, max_steps=config.max_episode_steps,
-                                  task_variation=config.task_variation, action_repeat=config.action_repeat,
-                                  variation_seed=config.seed + (EVALUATION_SEED_OFFSET if evaluation else 0),
-                                  cycle_variations=evaluation)
+        pixels = config.obs != "state"
+        env = make_metaworld_env(config.task, config.task_seed, max_steps=config.max_episode_steps,
+                                 task_variation=config.task_variation, action_repeat=config.action_repeat,
+                                 variation_seed=config.seed + (EVALUATION_SEED_OFFSET if evaluation else 0),
+                                 cycle_variations=evaluation, render=pixels, image_size=config.image_size,
+                                 camera=CAMERA)
+        if not pixels:
+            return env
+        # Outside the action repeat: one frame is rendered per agent step, the one that is kept.
+        return PixelObservation(env, stack=config.frame_stack, image_size=config.image_size,
+                                include_state=config.obs == "pixels+state")
 
     def record_expert_demos(self, config: TrainConfig, episodes: int,
                             out: str | os.PathLike[str]) -> list[Demonstration]:
         return collect_expert_demos(config.task, episodes, out, task_seed=config.task_seed,
-                                    action_repeat=config.action_repeat)
+                                    action_repeat=config.action_repeat, image_size=config.image_size)
 
     def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
         return tuple(config.semantic_flags) or TASK_FLAGS.get(config.task, ("success",))
@@ -80,6 +93,8 @@ class MetaWorldSuite(Suite):
         return task.removesuffix("-v3").replace("-", " ")
 
     def featurizer(self, config: TrainConfig, demos: Sequence[Demonstration]) -> Featurizer | None:
+        if config.obs != "state":
+            return None  # pixel runs compare the learner's features (koi_sb3.learned_rewards)
         if config.features == "relative":
             return RelativeMetaWorldFeatures.fit([d.observations for d in demos], min_std=config.feature_min_std)
         return super().featurizer(config, demos)
