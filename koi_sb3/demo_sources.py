@@ -25,6 +25,7 @@ import numpy as np
 from gymnasium import spaces
 
 from koi_sb3.demos import Demonstration
+from koi_sb3.pixels import render_frame
 
 __all__ = ["RecordedDemos", "check_spaces_match", "demos_from_minari", "load_policy", "record_policy_demos"]
 
@@ -133,7 +134,7 @@ def record_policy_demos(env: gym.Env[Any, Any], policy: Policy, episodes: int, *
 def _record_episode(env: gym.Env[Any, Any], policy: Policy, *, seed: int | None, frames: bool,
                     image_size: int) -> tuple[Demonstration, bool | None]:
     observation, _ = env.reset(seed=seed)
-    observations, actions, infos, images = [observation], [], [], [_frame(env, image_size)] if frames else []
+    observations, actions, infos, images = [observation], [], [], [render_frame(env, image_size)] if frames else []
     done = False
     while not done:
         action = np.asarray(policy(observation), dtype=np.float64).reshape(env.action_space.shape or (-1,))
@@ -142,22 +143,13 @@ def _record_episode(env: gym.Env[Any, Any], policy: Policy, *, seed: int | None,
         actions.append(action)
         infos.append(info)
         if frames:
-            images.append(_frame(env, image_size))
+            images.append(render_frame(env, image_size))
         done = terminated or truncated
     flat = [np.asarray(spaces.flatten(env.observation_space, o), dtype=np.float64) for o in observations]
     demo = Demonstration(np.stack(flat), np.stack(actions).reshape(len(actions), -1),
                          frames=np.stack(images) if frames else None, infos=_numeric_infos(infos))
     success = infos[-1].get("is_success")
     return demo, None if success is None else bool(success)
-
-
-def _frame(env: gym.Env[Any, Any], size: int) -> np.ndarray:
-    import cv2
-
-    frame = env.render()
-    if not isinstance(frame, np.ndarray) or frame.ndim != 3:
-        raise ValueError("frames need an env that renders rgb_array images (make it with render_mode='rgb_array')")
-    return np.ascontiguousarray(cv2.resize(frame[..., :3], (size, size), interpolation=cv2.INTER_AREA), np.uint8)
 
 
 def _numeric_infos(infos: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:

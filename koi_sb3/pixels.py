@@ -31,17 +31,38 @@ from torch.nn import functional as F
 
 from koi_sb3.demos import Demonstration
 
-__all__ = ["PIXELS_KEY", "STATE_KEY", "PixelObservation", "pixel_demos", "random_shift", "stack_frames"]
+__all__ = ["PIXELS_KEY", "STATE_KEY", "PixelObservation", "pixel_demos", "random_shift", "render_frame",
+           "stack_frames"]
 
 PIXELS_KEY = "pixels"
 STATE_KEY = "state"
 
 
+def render_frame(env: gym.Env[Any, Any], size: int) -> np.ndarray:
+    """``env.render()`` as ``(size, size, 3)`` uint8, resized with OpenCV's area filter where it differs.
+
+    Demo frames and pixel observations both come from here, so a demo's frames are the
+    observations the agent sees.
+    """
+    frame: Any = env.render()
+    if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] < 3:
+        raise ValueError(f"pixel observations and frames need an env that renders (H, W, 3) rgb_array images (make "
+                         f"it with render_mode='rgb_array'); it rendered {type(frame).__name__} "
+                         f"{getattr(frame, 'shape', '')}")
+    frame = frame[..., :3]
+    if frame.shape[:2] != (size, size):
+        import cv2
+
+        frame = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(frame, dtype=np.uint8)
+
+
 class PixelObservation(gym.Wrapper[Any, Any, Any, Any]):
     """Replaces the env's observation with its last ``stack`` rendered frames, ``(3 * stack, H, W)`` uint8.
 
-    The env must render ``rgb_array`` frames of ``(H, W, 3)``; one frame is rendered per
-    ``step`` (put an action repeat inside this wrapper, so only the kept frame is rendered).
+    The env must render ``rgb_array`` frames ``(H, W, 3)`` (resized to ``image_size`` where they
+    differ: :func:`render_frame`); one frame is rendered per ``step`` (put an action repeat inside
+    this wrapper, so only the kept frame is rendered).
     ``include_state=True`` gives ``{"pixels": stack, "state": observation}``.
 
     Example:
@@ -65,16 +86,11 @@ class PixelObservation(gym.Wrapper[Any, Any, Any, Any]):
             self.observation_space = spaces.Dict({PIXELS_KEY: pixels, STATE_KEY: env.observation_space})
         else:
             self.observation_space = pixels
-        self.image_shape = (image_size, image_size, 3)  # what env.render() must return
+        self.image_size = image_size
         self._frames: deque[np.ndarray] = deque(maxlen=stack)
 
     def _frame(self) -> np.ndarray:
-        frame: Any = self.env.render()
-        if frame is None or np.shape(frame) != self.image_shape:
-            raise ValueError(f"PixelObservation needs the env to render (H, W, 3) = {self.image_shape} frames; it "
-                             f"rendered {None if frame is None else np.shape(frame)} (make the env with "
-                             "render_mode='rgb_array' at that size)")
-        return np.ascontiguousarray(np.asarray(frame, dtype=np.uint8).transpose(2, 0, 1))
+        return np.ascontiguousarray(render_frame(self.env, self.image_size).transpose(2, 0, 1))
 
     def _observation(self, state: Any) -> Any:
         pixels = np.concatenate(list(self._frames), axis=0)

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 from gymnasium.wrappers import TimeLimit
 
+from koi_sb3.pixels import PixelObservation
 from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, ActionRepeat, SeedFirstReset, SuccessInfo, Suite
 
 if TYPE_CHECKING:
@@ -37,15 +38,21 @@ class GymnasiumSuite(Suite):
 
     name = "gymnasium"
     protocols = ("native",)
+    observation_modes = ("state", "pixels", "pixels+state")
 
     def check_task(self, task: str) -> None:
         resolve_entry_point(task) if ":" in task else _check_registered(task)
 
     def make_env(self, config: TrainConfig, *, evaluation: bool = False) -> gym.Env[Any, Any]:
-        env = make_gymnasium_env(config.task, config.env_kwargs)
+        pixels = config.obs != "state"
+        kwargs = {**config.env_kwargs, "render_mode": "rgb_array"} if pixels else config.env_kwargs
+        env = make_gymnasium_env(config.task, kwargs)
         env = SuccessInfo(env, config.success_key)
         if config.action_repeat > 1:
             env = ActionRepeat(env, config.action_repeat)
+        if pixels:  # frames resized to image_size, rendered once per agent step
+            env = PixelObservation(env, stack=config.frame_stack, image_size=config.image_size,
+                                   include_state=config.obs == "pixels+state")
         if config.max_episode_steps is not None:  # agent steps; without it the env ends its own episodes
             env = TimeLimit(env, config.max_episode_steps)
         if evaluation:
