@@ -25,6 +25,15 @@ from koi_sb3.rewards import OTRewarder
 from koi_sb3.suites import get_suite
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Small convolutions on 2 shared cores run many times faster on one thread than on two that compete."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
 class NoisyFrames(gym.Env[np.ndarray, np.ndarray]):
     """Random 6x6 frames (every frame tells which episode and step it is) and episodes of 3-7 steps."""
 
@@ -294,7 +303,8 @@ def test_cli_trains_on_pixels_for_500_steps(tmp_path):
     result = invoke("train", "--task", "drawer-open-v3", "--obs", "pixels", "--steps", "500", "--bc-steps", "10",
                     "--eval-every", "500", "--eval-episodes", "1", "--out", out, "--set", "image_size=32",
                     "--set", "batch_size=16", "--set", "bc_batch_size=16", "--set", "learning_starts=300",
-                    "--set", "max_episode_steps=100", "--set", "reward_refresh_steps=250")
+                    "--set", "max_episode_steps=100", "--set", "reward_refresh_steps=250",
+                    "--set", "torch_threads=1")
     assert result.exit_code == 0, result.output
     for name in ("config.json", "demos.npz", "keystates.json", "evaluations.csv", "final_model.zip",
                  "learning_curve.png"):
