@@ -31,6 +31,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 from collections import deque
@@ -514,8 +515,11 @@ class KOIDDPG(DDPG):
             index = th.randint(len(self.demo_observations), (batch,), device=self.device)
             demo_rows, counts = th.unique(index, return_counts=True)
             demo_observations = self._structured(self.demo_observations[demo_rows])
-            outputs = self.actor(concatenate_observations(observations, demo_observations)).float()
-            actions, demo_predictions = outputs[:batch], outputs[batch:]
+            if self.pixels:  # the replay batch is already encoded (reuse_outputs): only the demo rows are new
+                actions, demo_predictions = self.actor(observations).float(), self.actor(demo_observations).float()
+            else:
+                outputs = self.actor(concatenate_observations(observations, demo_observations)).float()
+                actions, demo_predictions = outputs[:batch], outputs[batch:]
         else:
             actions = self.actor(observations).float()
         policy_means = actions
@@ -598,53 +602,12 @@ class KOIDDPG(DDPG):
             return  # no episode has finished yet: there is no reward to learn from
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
-        actor_losses, critic_losses, stats_log = [], [], []
+        actor_losses: list[float] = []
+        critic_losses: list[float] = []
+        stats_log: list[dict[str, float]] = []
         for _ in range(gradient_steps):
-            self._n_updates += 1
-            demo_data = self._demo_batch(batch_size)
-            replay_rows = batch_size - (0 if demo_data is None else demo_data.observations.shape[0])
-            rows, env_indices = self.replay_buffer.sample_slots(replay_rows)
-            replay_data = self.replay_buffer.samples_at(rows, env_indices, env=self._vec_normalize_env)
-            bc_actions = self._bc_actions_at(rows, env_indices)
-            if demo_data is not None:
-                replay_data = concatenate_samples(replay_data, demo_data)
-                bc_actions = None if bc_actions is None else th.cat([bc_actions, self._demo_bc_actions(demo_data)])
-            if self.pixels:
-                replay_data = replay_data._replace(observations=self._augment(replay_data.observations),
-                                                   next_observations=self._augment(replay_data.next_observations))
-            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-            with th.no_grad(), self._autocast():
-                next_q_values = self.next_values(replay_data.next_observations)
-            with th.no_grad():
-                target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
-            with self._autocast():
-                current_q_values = self.critic(replay_data.observations, replay_data.actions)
-            critic_loss = th.stack([F.mse_loss(q.float(), target_q_values) for q in current_q_values]).sum()
-            critic_losses.append(critic_loss.item())
-            self.critic.optimizer.zero_grad()
-            critic_loss.backward()
-            self.critic.optimizer.step()
-
-            if self._n_updates % self.policy_delay != 0:
-                continue
-            if self.num_timesteps > self.learning_starts + self.critic_warmup_steps:
-                # The critic's weights get no gradient from the actor loss (SB3 computes and then
-                # discards it); freezing them skips that part of the backward pass.
-                self.critic.requires_grad_(False)
-                with self._autocast():
-                    actor_loss, stats = self.actor_loss(replay_data.observations, bc_actions)
-                actor_losses.append(actor_loss.item())
-                stats_log.append(stats)
-                self.actor.optimizer.zero_grad()
-                actor_loss.backward()
-                self.critic.requires_grad_(True)
-                self.actor.optimizer.step()
-            # Targets track the networks during a critic warm-up too (the actor's is unchanged then).
-            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-            polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
-            polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
-            polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
-
+            with self._reusing_encodings():
+                self._update(batch_size, actor_losses, critic_losses, stats_log)
         if self.diagnostics_every and self.num_timesteps >= self._next_diagnostics:
             self._next_diagnostics = (self.num_timesteps // self.diagnostics_every + 1) * self.diagnostics_every
             for key, value in self.diagnostics().items():
@@ -655,6 +618,61 @@ class KOIDDPG(DDPG):
             self.logger.record("train/actor_loss", np.mean(actor_losses))
             for key in sorted({key for stats in stats_log for key in stats}):
                 self.logger.record(f"train/{key}", np.mean([s[key] for s in stats_log if key in s]))
+
+    def _reusing_encodings(self) -> Any:
+        """Pixels: encode each batch once per update (:meth:`koi_sb3.encoders.DrQEncoder.reuse_outputs`)."""
+        if isinstance(self.policy, DrQPolicy):
+            return self.policy.encoder.reuse_outputs()
+        return contextlib.nullcontext()
+
+    def _update(self, batch_size: int, actor_losses: list[float], critic_losses: list[float],
+                stats_log: list[dict[str, float]]) -> None:
+        """One critic update and, every ``policy_delay`` updates, an actor update and the soft target updates."""
+        assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
+        self._n_updates += 1
+        demo_data = self._demo_batch(batch_size)
+        replay_rows = batch_size - (0 if demo_data is None else demo_data.observations.shape[0])
+        rows, env_indices = self.replay_buffer.sample_slots(replay_rows)
+        replay_data = self.replay_buffer.samples_at(rows, env_indices, env=self._vec_normalize_env)
+        bc_actions = self._bc_actions_at(rows, env_indices)
+        if demo_data is not None:
+            replay_data = concatenate_samples(replay_data, demo_data)
+            bc_actions = None if bc_actions is None else th.cat([bc_actions, self._demo_bc_actions(demo_data)])
+        if self.pixels:
+            replay_data = replay_data._replace(observations=self._augment(replay_data.observations),
+                                               next_observations=self._augment(replay_data.next_observations))
+        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+        with th.no_grad(), self._autocast():
+            next_q_values = self.next_values(replay_data.next_observations)
+        with th.no_grad():
+            target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
+        with self._autocast():
+            current_q_values = self.critic(replay_data.observations, replay_data.actions)
+        critic_loss = th.stack([F.mse_loss(q.float(), target_q_values) for q in current_q_values]).sum()
+        critic_losses.append(critic_loss.item())
+        self.critic.optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic.optimizer.step()
+
+        if self._n_updates % self.policy_delay != 0:
+            return
+        if self.num_timesteps > self.learning_starts + self.critic_warmup_steps:
+            # The critic's weights get no gradient from the actor loss (SB3 computes and then
+            # discards it); freezing them skips that part of the backward pass.
+            self.critic.requires_grad_(False)
+            with self._autocast():
+                actor_loss, stats = self.actor_loss(replay_data.observations, bc_actions)
+            actor_losses.append(actor_loss.item())
+            stats_log.append(stats)
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.critic.requires_grad_(True)
+            self.actor.optimizer.step()
+        # Targets track the networks during a critic warm-up too (the actor's is unchanged then).
+        polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+        polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
+        polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
 
     def diagnostics(self, episodes: int = 10) -> dict[str, float]:
         """What the critic believes against what happened, on the last finished episodes.

@@ -10,13 +10,15 @@ Example:
     >>> import gymnasium as gym, torch as th
     >>> space = gym.spaces.Box(0, 255, (9, 84, 84), dtype="uint8")
     >>> encoder = DrQEncoder(space)
-    >>> encoder(th.zeros(2, 9, 84, 84)).shape   # (B, 32 * 35 * 35)
+    >>> encoder(th.zeros(2, 9, 84, 84)).shape   # values in [0, 255] -> (B, 32 * 35 * 35)
     torch.Size([2, 39200])
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -40,10 +42,11 @@ def is_pixel_space(space: spaces.Space[Any]) -> bool:
 
 
 class DrQEncoder(th.nn.Module):
-    """``(B, C, H, W)`` images in [0, 1] (SB3 divides uint8 by 255) -> ``(B, repr_dim)``.
+    """``(B, C, H, W)`` images with values in [0, 255] (uint8 or float) -> ``(B, repr_dim)``.
 
     Four 3x3 convolutions with 32 channels (the first with stride 2), ReLU after each, as in
-    DrQ-v2; images are shifted to [-0.5, 0.5] first.
+    DrQ-v2; images are scaled to [-0.5, 0.5] first (here, not by SB3's preprocessing, so that a
+    batch keeps its identity for :meth:`reuse_outputs`).
     """
 
     def __init__(self, image_space: spaces.Space[Any]) -> None:
@@ -58,9 +61,32 @@ class DrQEncoder(th.nn.Module):
             th.nn.Flatten())
         with th.no_grad():
             self.repr_dim = int(self.convnet(th.zeros(1, *shape)).shape[1])
+        self._memo: dict[int, tuple[th.Tensor, th.Tensor]] | None = None
 
     def forward(self, images: th.Tensor) -> th.Tensor:
-        return self.convnet(images - 0.5)
+        if self._memo is None:
+            return self.convnet(images / 255.0 - 0.5)
+        hit = self._memo.get(id(images))
+        if hit is not None and hit[0] is images:
+            return hit[1].detach()
+        encoded = self.convnet(images / 255.0 - 0.5)
+        self._memo[id(images)] = (images, encoded)
+        return encoded
+
+    @contextlib.contextmanager
+    def reuse_outputs(self) -> Iterator[None]:
+        """Within the block, a batch encoded once is not encoded again: later calls get that output, detached.
+
+        DrQ-v2's update encodes the batch once, trains the encoder with the critic's loss, and
+        gives the actor those features detached; the next observations are encoded once for
+        every target network. This gives SB3's separate networks the same, at a third of the
+        convolutions.
+        """
+        self._memo = {}
+        try:
+            yield
+        finally:
+            self._memo = None
 
 
 class PixelFeatures(BaseFeaturesExtractor):
@@ -116,6 +142,7 @@ class DrQPolicy(KOIPolicy):
         self.features_dim = features_dim
         self._image_space = image_space  # the encoder is made in _build: a Module cannot be set before Module.__init__
         kwargs["share_features_extractor"] = False
+        kwargs["normalize_images"] = False  # the encoder scales them itself
         super().__init__(observation_space, action_space, *args, **kwargs)
 
     def _features(self, detach: bool) -> PixelFeatures:

@@ -155,8 +155,7 @@ class LearnedOTReward:
         with th.no_grad():
             for start in range(0, _length(observations), 256):
                 chunk = _slice(observations, start, start + 256)
-                chunk = {k: v.float() / (255.0 if k == PIXELS_KEY else 1.0) for k, v in chunk.items()} \
-                    if isinstance(chunk, dict) else chunk.float() / 255.0
+                chunk = {k: v.float() for k, v in chunk.items()} if isinstance(chunk, dict) else chunk.float()
                 chunks.append(network(chunk).double().cpu().numpy())
         return np.concatenate(chunks)
 

@@ -206,6 +206,21 @@ def test_encoder_learns_from_the_critic_only():
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in encoder)
 
 
+def test_an_update_encodes_each_batch_once_and_hands_it_on_detached():
+    model = KOIDDPG("CnnPolicy", pixel_cartpole(), seed=0)
+    encoder = model.policy.encoder
+    images = th.rand(4, 9, 16, 16) * 255
+    calls = []
+    encoder.convnet.register_forward_hook(lambda *_: calls.append(1))
+    with encoder.reuse_outputs():
+        first = encoder(images)
+        again = encoder(images)
+        encoder(images.clone())
+    assert len(calls) == 2 and first.requires_grad and not again.requires_grad and th.equal(first, again)
+    encoder(images)
+    assert len(calls) == 3  # outside the block nothing is kept
+
+
 def test_bc_on_image_demos_lowers_the_demo_loss_and_trains_the_encoder():
     config = TrainConfig(task="drawer-open-v3", obs="pixels", image_size=32)
     env = get_suite("metaworld").make_env(config)
