@@ -250,6 +250,9 @@ class KOIDDPG(DDPG):
             raise ValueError(f"`diagnostics_every` must be >= 0, got {diagnostics_every}")
         if augmentation_pad < 0:
             raise ValueError(f"`augmentation_pad` must be >= 0, got {augmentation_pad}")
+        if learned_reward is None and reward_info_key is None:
+            raise ValueError("`reward_info_key=None` means the learner computes the rewards: pass `learned_reward` "
+                             "(koi_sb3.learned_rewards.LearnedOTReward), or keep the wrapper's info key")
         if learned_reward is not None:
             if demo_batch_fraction > 0:
                 raise ValueError("`demo_batch_fraction` > 0 needs the reward wrapper's demo rewards; a learned "

@@ -303,6 +303,11 @@ def test_reward_wrapper_on_images_matches_ot_on_flattened_arrays():
     np.testing.assert_allclose(info["koi"]["raw_rewards"], expected)
 
 
+def test_learner_side_rewards_need_a_learned_reward():
+    with pytest.raises(ValueError, match="learned_reward"):
+        KOIDDPG("CnnPolicy", pixel_cartpole(), reward_info_key=None)
+
+
 def test_pixel_demos_need_frames_of_the_env_size():
     demo = record_demo(ContinuousCartPole(max_steps=10))
     with pytest.raises(ValueError, match="demo 0 has no frames"):
