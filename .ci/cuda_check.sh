@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The CUDA checks of issue 16, for a machine with an NVIDIA GPU and a CUDA build of torch in .venv
+# The CUDA checks of issues 16 and 12 (pixels), for a machine with an NVIDIA GPU and a CUDA build of torch in .venv
 # (this project's set-up installs the CPU build; on a GPU machine install a CUDA one first).
-# Without a GPU it says so and exits 0. About 2 minutes on one GPU.
+# Without a GPU it says so and exits 0. About 5 minutes on one GPU.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
@@ -20,3 +20,6 @@ out="$(mktemp -d)/run"
   --eval-episodes 1 --set device=cuda --set precision=auto --set learning_starts=500 --out "$out"
 grep -E '"resolved_(device|precision)"' "$out/config.json"
 CUDA_VISIBLE_DEVICES="" .venv/bin/koi-sb3 evaluate "$out/final_model.zip" --episodes 2
+# Pixels (issue 12): the pixel tests, then the pixel cost benchmark with its training part on the GPU.
+"$PY" -m pytest -q -p no:warnings tests/test_pixels.py
+"$PY" benchmarks/pixels.py --device cuda --train-steps 3000 --learning-starts 1000 --out "$(dirname "$out")/pixels.json"
