@@ -190,7 +190,8 @@ def pixel_cartpole_demo(include_state=False, size=16):
 
 def test_encoder_learns_from_the_critic_only():
     env = pixel_cartpole()
-    model = KOIDDPG("CnnPolicy", env, demos=[pixel_cartpole_demo()], learning_starts=10, batch_size=8, seed=0)
+    model = KOIDDPG("CnnPolicy", env, demos=[pixel_cartpole_demo()], learning_starts=10, batch_size=8, seed=0,
+                    device="cpu")
     policy = model.policy
     assert isinstance(policy, DrQPolicy)
     encoder = list(policy.encoder.parameters())
@@ -207,7 +208,7 @@ def test_encoder_learns_from_the_critic_only():
 
 
 def test_an_update_encodes_each_batch_once_and_hands_it_on_detached():
-    model = KOIDDPG("CnnPolicy", pixel_cartpole(), seed=0)
+    model = KOIDDPG("CnnPolicy", pixel_cartpole(), seed=0, device="cpu")
     encoder = model.policy.encoder
     images = th.rand(4, 9, 16, 16) * 255
     calls = []
@@ -225,7 +226,7 @@ def test_bc_on_image_demos_lowers_the_demo_loss_and_trains_the_encoder():
     config = TrainConfig(task="drawer-open-v3", obs="pixels", image_size=32)
     env = get_suite("metaworld").make_env(config)
     demo = record_expert_demo("drawer-open-v3", image_size=32, action_repeat=2)
-    model = KOIDDPG("CnnPolicy", env, demos=pixel_demos([demo], env.observation_space), seed=0)
+    model = KOIDDPG("CnnPolicy", env, demos=pixel_demos([demo], env.observation_space), seed=0, device="cpu")
     before_loss = model.demo_mse()
     before = [p.detach().clone() for p in model.policy.encoder.parameters()]
     losses = model.pretrain_bc(100, batch_size=32, learning_rate=1e-3)
@@ -242,7 +243,7 @@ def test_learned_reward_uses_a_frozen_copy_refreshed_on_schedule():
     demo = pixel_cartpole_demo()
     reward = LearnedOTReward([demo.observations], env.observation_space, refresh_every=30)
     model = KOIDDPG("CnnPolicy", env, demos=[demo], learned_reward=reward, learning_starts=25, batch_size=8,
-                    seed=0, train_freq=1)
+                    seed=0, train_freq=1, device="cpu")
     assert model.replay_buffer.info_key is None and isinstance(model.replay_buffer, FrameStackReplayBuffer)
     network = reward.network
     assert network is not model.policy.actor.features_extractor
@@ -268,7 +269,7 @@ def test_learned_reward_of_the_demo_itself_is_its_best():
     demo = pixel_cartpole_demo()
     for features in ("raw", "random-encoder"):
         reward = LearnedOTReward([demo.observations], env.observation_space, features=features)
-        model = KOIDDPG("CnnPolicy", env, demos=[demo], seed=0)
+        model = KOIDDPG("CnnPolicy", env, demos=[demo], seed=0, device="cpu")
         reward.attach(model.policy)
         reached = unflatten_observations(th.as_tensor(demo.observations[1:]), env.observation_space)
         own = reward.episode_rewards(reached)["raw_rewards"].sum()
@@ -281,7 +282,7 @@ def test_dict_observations_train_with_multi_input_policy():
     demo = pixel_cartpole_demo(include_state=True)
     reward = LearnedOTReward([demo.observations], env.observation_space, refresh_every=20)
     model = KOIDDPG("MultiInputPolicy", env, demos=[demo], learned_reward=reward, learning_starts=20, batch_size=8,
-                    seed=0, bc_proposals=True, diagnostics_every=20)
+                    seed=0, bc_proposals=True, diagnostics_every=20, device="cpu")
     model.pretrain_bc(5, batch_size=8)
     model.learn(45)
     assert model.replay_buffer.num_ready > 0 and model.policy.encoder is model.policy.critic.features_extractor.encoder
@@ -305,7 +306,7 @@ def test_reward_wrapper_on_images_matches_ot_on_flattened_arrays():
 
 def test_learner_side_rewards_need_a_learned_reward():
     with pytest.raises(ValueError, match="learned_reward"):
-        KOIDDPG("CnnPolicy", pixel_cartpole(), reward_info_key=None)
+        KOIDDPG("CnnPolicy", pixel_cartpole(), reward_info_key=None, device="cpu")
 
 
 def test_pixel_demos_need_frames_of_the_env_size():
