@@ -219,8 +219,9 @@ def collect(
     frames: Annotated[bool, typer.Option(help="With --env --policy: store 84x84 renders (for --semantic vlm or "
                                          "uvd on frames, and flow motion).")] = False,
     task_seed: Annotated[int, typer.Option(help=HELP["task_seed"])] = 0,
-    image_size: Annotated[int, typer.Option(help="Side of the Meta-World expert's frames in pixels: the training "
-                                            "run's image_size for --obs pixels (the paper's 84).")] = 84,
+    image_size: Annotated[int, typer.Option(help="Side of the recorded frames in pixels (the Meta-World expert's, "
+                                            "or --frames'): the training run's image_size for --obs pixels (the "
+                                            "paper's 84).")] = 84,
     max_steps: Annotated[int, typer.Option(help="Step limit of a Meta-World expert episode (cut at success + "
                                            "margin).")] = 500,
     success_margin: Annotated[int, typer.Option(help="Steps kept after the first success (Meta-World).")] = 10,
@@ -306,7 +307,7 @@ def _policy_demos(config: TrainConfig, policy: str, episodes: int, all_episodes:
     try:
         act = load_policy(policy, environment)
         recorded = record_policy_demos(environment, act, episodes, only_successful=not all_episodes,
-                                       seed=config.seed, frames=frames)
+                                       seed=config.seed, frames=frames, image_size=config.image_size)
     finally:
         environment.close()
     known = [s for s in recorded.successes if s is not None]

@@ -20,10 +20,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from koi_sb3._files import atomic_path
 from koi_sb3.demos import Demonstration
+from koi_sb3.pixels import PIXELS_KEY
 
 __all__ = ["EVALUATIONS_HEADER", "EvaluationResult", "drop_evaluations_after", "evaluate_success",
            "last_evaluation", "record_evaluation", "record_rollout"]
@@ -52,9 +54,19 @@ def record_rollout(model: Any, env: Any) -> tuple[Demonstration, float, bool]:
         actions.append(action)
         total += float(reward)
         done = terminated or truncated
-    episode = Demonstration(np.asarray(observations, dtype=np.float64).reshape(len(observations), -1),
-                            np.asarray(actions, dtype=np.float64).reshape(len(actions), -1))
+    space = env.observation_space
+    flat = np.stack([np.asarray(gym.spaces.flatten(space, o), dtype=np.float64) for o in observations])
+    episode = Demonstration(flat, np.asarray(actions, dtype=np.float64).reshape(len(actions), -1),
+                            frames=_newest_frames(observations))
     return episode, total, bool(info.get("is_success", False))
+
+
+def _newest_frames(observations: list[Any]) -> np.ndarray | None:
+    """``(T + 1, H, W, 3)``: the newest frame of each stacked pixel observation, or None for other observations."""
+    pixels = [o[PIXELS_KEY] if isinstance(o, dict) else o for o in observations]
+    if not (isinstance(pixels[0], np.ndarray) and pixels[0].dtype == np.uint8 and pixels[0].ndim == 3):
+        return None
+    return np.stack([np.asarray(p[-3:]).transpose(1, 2, 0) for p in pixels])
 
 
 def evaluate_success(model: Any, env: Any, episodes: int) -> EvaluationResult:

@@ -17,6 +17,7 @@ from koi_sb3.buffers import EpisodeRewardReplayBuffer
 from koi_sb3.config import TrainConfig
 from koi_sb3.demos import Demonstration
 from koi_sb3.encoders import DrQPolicy
+from koi_sb3.evaluation import evaluate_success, record_rollout
 from koi_sb3.learned_rewards import LearnedOTReward, unflatten_observations
 from koi_sb3.metaworld_env import record_expert_demo
 from koi_sb3.pixel_buffer import FrameStackReplayBuffer
@@ -285,6 +286,11 @@ def test_dict_observations_train_with_multi_input_policy():
                     seed=0, bc_proposals=True, diagnostics_every=20, device="cpu")
     model.pretrain_bc(5, batch_size=8)
     model.learn(45)
+    result = evaluate_success(model, pixel_cartpole(include_state=True), episodes=2)
+    assert len(result.returns) == 2
+    rollout, _, _ = record_rollout(model, pixel_cartpole(include_state=True))
+    assert rollout.observations.shape[1] == spaces.flatdim(env.observation_space)
+    assert rollout.frames is not None and rollout.frames.shape[1:] == (16, 16, 3)
     assert model.replay_buffer.num_ready > 0 and model.policy.encoder is model.policy.critic.features_extractor.encoder
     assert np.isfinite(list(model.diagnostics().values())).all()
 
