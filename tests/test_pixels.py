@@ -324,10 +324,11 @@ def test_pixel_demos_need_frames_of_the_env_size():
         pixel_demos([big], pixel_cartpole(size=16).observation_space)
 
 
-def test_cli_trains_on_pixels_for_500_steps(tmp_path):
+@pytest.mark.parametrize("obs", ["pixels", "pixels+state"])
+def test_cli_trains_on_pixels_for_500_steps(tmp_path, obs):
     """`koi-sb3 train --obs pixels`: a Meta-World run from its own scripted demo, every file written."""
     out = tmp_path / "run"
-    result = invoke("train", "--task", "drawer-open-v3", "--obs", "pixels", "--steps", "500", "--bc-steps", "10",
+    result = invoke("train", "--task", "drawer-open-v3", "--obs", obs, "--steps", "500", "--bc-steps", "10",
                     "--eval-every", "500", "--eval-episodes", "1", "--out", out, "--set", "image_size=32",
                     "--set", "batch_size=16", "--set", "bc_batch_size=16", "--set", "learning_starts=300",
                     "--set", "max_episode_steps=100", "--set", "reward_refresh_steps=250",
@@ -337,10 +338,14 @@ def test_cli_trains_on_pixels_for_500_steps(tmp_path):
                  "learning_curve.png"):
         assert (out / name).is_file(), name
     config = json.loads((out / "config.json").read_text())
-    assert config["obs"] == "pixels" and config["image_size"] == 32
+    assert config["obs"] == obs and config["image_size"] == 32
     assert [line.split(",")[0] for line in (out / "evaluations.csv").read_text().split()[1:]] == ["0", "500"]
     model = KOIDDPG.load(out / "final_model.zip")
-    assert isinstance(model.policy, DrQPolicy) and model.observation_space.shape == (9, 32, 32)
+    space = model.observation_space
+    assert isinstance(model.policy, DrQPolicy)
+    assert (space["pixels"] if obs == "pixels+state" else space).shape == (9, 32, 32)
+    result = invoke("evaluate", out / "final_model.zip", "--episodes", "1")
+    assert result.exit_code == 0 and "drawer-open-v3" in result.output
 
 
 def test_cli_pixel_run_refuses_demos_without_frames(tmp_path):
