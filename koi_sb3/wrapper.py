@@ -40,9 +40,14 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
     """Buffers each episode and, at its end, computes KOI (or ROT) rewards with OT.
 
     Args:
-        env: any gymnasium env with a Box or flattenable (Dict, Tuple) observation space.
+        env: any gymnasium env with a Box (vectors, or images such as
+            :class:`koi_sb3.pixels.PixelObservation`'s, flattened) or flattenable (Dict, Tuple)
+            observation space.
         demos: demonstrations; their ``observations`` must be the env's observations,
-            flattened with ``gymnasium.spaces.flatten`` for non-Box spaces.
+            flattened (``reshape(-1)`` for a Box, ``gymnasium.spaces.flatten`` otherwise;
+            :func:`koi_sb3.pixels.pixel_demos` makes them from frames). On images the cosine
+            compares raw pixel values; the pixel learner's reward on learned features is
+            :class:`koi_sb3.learned_rewards.LearnedOTReward` instead.
         expert_weights: one marginal ``(N_k + 1,)`` per demo (e.g. ``KeyStates.weights``);
             None gives ROT's uniform marginal.
         featurizer: ``(T, d) -> (T, f)`` applied to agent and expert states alike
