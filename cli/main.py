@@ -206,8 +206,16 @@ def collect(
                                                "scripted module:function (observation -> action).")] = None,
     minari: Annotated[str | None, typer.Option(help="A local Minari dataset id (nothing is downloaded); with --env "
                                                "its spaces are checked against the env's.")] = None,
+    hdf5: Annotated[Path | None, typer.Option(help="An HDF5 file in robomimic's layout (LIBERO's human demos: "
+                                              "data/demo_K/obs/KEY, actions); give --obs-keys.")] = None,
+    obs_keys: Annotated[str | None, typer.Option(help="With --hdf5: comma-separated obs keys, concatenated in this "
+                                                 "order (e.g. joint_states,gripper_states).")] = None,
+    image_key: Annotated[str | None, typer.Option(help="With --hdf5: the camera kept as frames (e.g. agentview_rgb)."
+                                                  )] = None,
+    flip_images: Annotated[bool, typer.Option(help="With --hdf5: turn the frames upside down (LIBERO's renders are)."
+                                              )] = False,
     episodes: Annotated[int, typer.Option(help="Demos to record (Meta-World: demo k on task variation k); with "
-                                          "--minari, the first N episodes.")] = 1,
+                                          "--minari or --hdf5, the first N episodes.")] = 1,
     all_episodes: Annotated[bool, typer.Option(help="Keep failed episodes too (success is known where the env "
                                                "reports it under --success-key).")] = False,
     out: Annotated[Path, typer.Option(help="Folder for demos.npz.")] = Path("demos"),
@@ -235,6 +243,24 @@ def collect(
     from koi_sb3.demos import save_demos
     from koi_sb3.suites import get_suite
 
+    if hdf5 is not None:
+        from koi_sb3.demo_sources import demos_from_robomimic
+
+        keys = parse_names(obs_keys)
+        if not keys:
+            raise ValueError("--hdf5 needs --obs-keys: the observation keys to concatenate (e.g. "
+                             "joint_states,gripper_states)")
+        demos = demos_from_robomimic(hdf5, keys, image_key=image_key, flip_images=flip_images, episodes=episodes)
+        if dry_run:
+            console.print_json(json.dumps({"source": f"HDF5 file {hdf5}", "episodes": len(demos),
+                                           "out": str(out / "demos.npz")}))
+            return
+        _make_folder(out)
+        save_demos(out / "demos.npz", demos)
+        console.print(f"wrote {len(demos)} demo(s) from {escape(str(hdf5))} "
+                      f"({', '.join(str(d.num_steps) for d in demos)} steps) to [bold]{escape(str(out / 'demos.npz'))}"
+                      "[/bold]")
+        return
     if minari is None and env is None and suite in (None, "metaworld") and (policy or frames):
         raise ValueError("--policy and --frames record from a gymnasium env: give --env too")
     if episodes < 1:

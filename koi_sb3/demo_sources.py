@@ -1,4 +1,5 @@
-"""Demos from anywhere: a trained SB3 model, a scripted controller, or a local Minari dataset.
+"""Demos from anywhere: a trained SB3 model, a scripted controller, a local Minari dataset, or a
+robomimic-layout HDF5 file (LIBERO's and robomimic's human demos).
 
 Every source ends in the project's pickle-free demo file (:mod:`koi_sb3.demos`); these
 functions are the one way in from other formats.
@@ -27,7 +28,8 @@ from gymnasium import spaces
 from koi_sb3.demos import Demonstration
 from koi_sb3.pixels import render_frame
 
-__all__ = ["RecordedDemos", "check_spaces_match", "demos_from_minari", "load_policy", "record_policy_demos"]
+__all__ = ["RecordedDemos", "check_spaces_match", "demos_from_minari", "demos_from_robomimic", "load_policy",
+           "record_policy_demos"]
 
 Policy = Callable[[Any], Any]
 
@@ -228,3 +230,89 @@ def _per_step_infos(infos: Any, steps: int) -> dict[str, np.ndarray]:
         if array.ndim == 1 and array.dtype.kind in "biuf" and len(array) in (steps, steps + 1):
             kept[key] = array[-steps:].astype(np.float64)
     return kept
+
+
+def demos_from_robomimic(path: str | os.PathLike[str], obs_keys: Sequence[str], *, image_key: str | None = None,
+                         flip_images: bool = False, episodes: int | None = None) -> list[Demonstration]:
+    """Demos from an HDF5 file in robomimic's layout (LIBERO's datasets use it).
+
+    The layout: ``data/demo_K/actions`` ``(N, a)`` and ``data/demo_K/obs/<key>`` ``(N, ...)``, one
+    observation per action (the one it was taken in), optionally ``data/demo_K/next_obs/<key>``.
+    A demo's observations are ``obs_keys`` concatenated (each flattened) in the given order,
+    with the last ``next_obs`` appended when the file has it (otherwise the last action is
+    dropped: a Demonstration needs the state each action led to). ``image_key`` names the
+    camera to keep as ``frames`` (``(N + 1, H, W, 3)`` uint8; ``flip_images`` turns LIBERO's
+    upside-down renders upright). Demos come in the order of K; ``episodes`` keeps the first ones.
+
+    Example:
+        >>> demos = demos_from_robomimic("libero_goal/put_the_bowl_on_the_plate_demo.hdf5",
+        ...                              ["joint_states", "gripper_states"], image_key="agentview_rgb",
+        ...                              flip_images=True)  # doctest: +SKIP
+    """
+    try:
+        import h5py
+    except ImportError as error:
+        raise ValueError("reading HDF5 demos needs h5py: pip install 'koi-sb3[minari]' (or h5py)") from error
+    if not obs_keys:
+        raise ValueError("`obs_keys` must name at least one observation key of the file (e.g. joint_states)")
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"HDF5 demo file {path} does not exist")
+    try:
+        handle = h5py.File(path, "r")
+    except OSError as error:
+        raise ValueError(f"{path} is not a readable HDF5 file: {error}") from None
+    with handle:
+        data = handle.get("data")
+        names = sorted((n for n in data.keys() if n.startswith("demo_")), key=_demo_number) \
+            if isinstance(data, h5py.Group) else []
+        if not names:
+            raise ValueError(f"{path} has no robomimic demos: expected groups data/demo_0, data/demo_1, ...")
+        if episodes is not None:
+            if not 1 <= episodes <= len(names):
+                raise ValueError(f"`episodes` must be between 1 and {len(names)} (the demos in {path}), got {episodes}")
+            names = names[:episodes]
+        return [_robomimic_demo(path, data[name], name, obs_keys, image_key, flip_images) for name in names]
+
+
+def _demo_number(name: str) -> int:
+    suffix = name.removeprefix("demo_")
+    return int(suffix) if suffix.isdigit() else 1 << 30
+
+
+def _robomimic_demo(path: Path, group: Any, name: str, obs_keys: Sequence[str], image_key: str | None,
+                    flip_images: bool) -> Demonstration:
+    where = f"{path}: {name}"
+    if "actions" not in group or "obs" not in group:
+        raise ValueError(f"{where} needs 'actions' and 'obs' (robomimic's layout); it has {sorted(group.keys())}")
+    actions = np.asarray(group["actions"], dtype=np.float64)
+    if actions.ndim != 2 or len(actions) < 2:
+        raise ValueError(f"{where}/actions must be (N, a) with N >= 2, got shape {actions.shape}")
+    steps = len(actions)
+
+    def read(key: str | None, *, image: bool = False) -> np.ndarray:
+        if key is None or key not in group["obs"]:
+            raise ValueError(f"{where}/obs has no {key!r}; its keys are {', '.join(sorted(group['obs'].keys()))}")
+        values = np.asarray(group["obs"][key])
+        if len(values) != steps:
+            raise ValueError(f"{where}/obs/{key} has {len(values)} rows for {steps} actions")
+        if "next_obs" in group and key in group["next_obs"]:
+            values = np.concatenate([values, np.asarray(group["next_obs"][key])[-1:]])
+        if image:
+            if values.ndim != 4 or values.shape[-1] != 3:
+                raise ValueError(f"{where}/obs/{key} is not (N, H, W, 3) images: shape {values.shape}")
+            return np.ascontiguousarray(values[:, ::-1] if flip_images else values, dtype=np.uint8)
+        if values.dtype.kind not in "biuf":
+            raise ValueError(f"{where}/obs/{key} is not numeric (dtype {values.dtype})")
+        return values.reshape(len(values), -1).astype(np.float64)
+
+    pieces = {key: read(key) for key in obs_keys}
+    frames = None if image_key is None else read(image_key, image=True)
+    lengths = {len(v) for v in [*pieces.values(), *([] if frames is None else [frames])]}
+    if len(lengths) > 1:
+        raise ValueError(f"{where}/next_obs holds some of the keys {[*obs_keys, image_key]} but not all")
+    observations = np.concatenate(list(pieces.values()), axis=1)
+    if len(observations) == steps:  # no next_obs: the last action's result is unknown
+        actions = actions[:-1]
+    return Demonstration(observations, actions, frames=frames)
+

@@ -2,12 +2,13 @@
 DataCollector)."""
 
 import gymnasium as gym
+import h5py
 import numpy as np
 import pytest
 from envs import ContinuousCartPole, expert_action, pendulum_controller
 from stable_baselines3 import DDPG, PPO
 
-from koi_sb3.demo_sources import demos_from_minari, load_policy, record_policy_demos
+from koi_sb3.demo_sources import demos_from_minari, demos_from_robomimic, load_policy, record_policy_demos
 
 
 @pytest.fixture(scope="module")
@@ -115,3 +116,68 @@ def test_minari_errors_name_the_dataset(minari_dataset):
         demos_from_minari("pendulum/other-v0")
     with pytest.raises(ValueError, match=r"`episodes` must be between 1 and 3"):
         demos_from_minari(minari_dataset, 4)
+
+
+def write_robomimic(path, numbers=(10, 2), steps=6, next_obs=True, drop=None):
+    """A small HDF5 file in robomimic's (and LIBERO's) layout, with demos data/demo_K for K in ``numbers``."""
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as handle:
+        data = handle.create_group("data")
+        for k in numbers:
+            group = data.create_group(f"demo_{k}")
+            group.create_dataset("actions", data=rng.normal(size=(steps, 7)))
+            for part in ("obs", "next_obs") if next_obs else ("obs",):
+                obs = group.create_group(part)
+                obs.create_dataset("joint_states", data=np.full((steps, 7), float(k)))
+                obs.create_dataset("gripper_states", data=rng.normal(size=(steps, 2)))
+                obs.create_dataset("agentview_rgb", data=np.arange(steps * 4 * 4 * 3, dtype=np.uint8).reshape(
+                    steps, 4, 4, 3))
+            if drop:
+                del group[drop]
+    return path
+
+
+def test_robomimic_hdf5_demos(tmp_path):
+    path = write_robomimic(tmp_path / "demos.hdf5")
+    demos = demos_from_robomimic(path, ["joint_states", "gripper_states"], image_key="agentview_rgb", flip_images=True)
+    assert [d.observations[0, 0] for d in demos] == [2.0, 10.0]  # demo_2 before demo_10
+    assert demos[0].observations.shape == (7, 9) and demos[0].actions.shape == (6, 7)
+    assert demos[0].frames.shape == (7, 4, 4, 3)
+    with h5py.File(path, "r") as handle:
+        first = np.asarray(handle["data/demo_2/obs/agentview_rgb"][0])
+    np.testing.assert_array_equal(demos[0].frames[0], first[::-1])
+    assert len(demos_from_robomimic(path, ["joint_states"], episodes=1)) == 1
+    short = demos_from_robomimic(write_robomimic(tmp_path / "no_next.hdf5", next_obs=False), ["joint_states"])
+    assert short[0].observations.shape == (6, 7) and short[0].actions.shape == (5, 7)
+
+
+def test_robomimic_hdf5_rejects_malformed_files(tmp_path):
+    with pytest.raises(ValueError, match="no 'eef_pos'; its keys are agentview_rgb, gripper_states, joint_states"):
+        demos_from_robomimic(write_robomimic(tmp_path / "a.hdf5"), ["eef_pos"])
+    with pytest.raises(ValueError, match="needs 'actions' and 'obs'"):
+        demos_from_robomimic(write_robomimic(tmp_path / "b.hdf5", drop="actions"), ["joint_states"])
+    (tmp_path / "c.hdf5").write_text("not hdf5")
+    with pytest.raises(ValueError, match="not a readable HDF5 file"):
+        demos_from_robomimic(tmp_path / "c.hdf5", ["joint_states"])
+    with pytest.raises(ValueError, match="episodes"):
+        demos_from_robomimic(write_robomimic(tmp_path / "d.hdf5"), ["joint_states"], episodes=3)
+    with h5py.File(tmp_path / "e.hdf5", "w") as handle:
+        handle.create_group("data")
+    with pytest.raises(ValueError, match="no robomimic demos"):
+        demos_from_robomimic(tmp_path / "e.hdf5", ["joint_states"])
+
+
+def test_cli_collects_from_robomimic_hdf5(tmp_path):
+    from clitools import invoke
+
+    from koi_sb3.demos import load_demos
+
+    path = write_robomimic(tmp_path / "demos.hdf5")
+    out = tmp_path / "out"
+    result = invoke("collect", "--hdf5", path, "--obs-keys", "joint_states,gripper_states", "--image-key",
+                    "agentview_rgb", "--episodes", "2", "--out", out)
+    assert result.exit_code == 0, result.output
+    demos = load_demos(out / "demos.npz")
+    assert len(demos) == 2 and demos[1].frames.shape == (7, 4, 4, 3)
+    bad = invoke("collect", "--hdf5", path, "--obs-keys", "eef_pos", "--out", tmp_path / "bad")
+    assert bad.exit_code == 2 and "no 'eef_pos'" in bad.output and not (tmp_path / "bad").exists()
