@@ -59,6 +59,9 @@ METHODS: dict[str, tuple[str | None, MotionSource]] = {
 # evaluate on the demo's own variation with no action repeat (this project's first setting:
 # one deterministic evaluation episode is all there is to see). "native": any other suite's env
 # as it comes (its own episode limit, no action repeat), z-scored OT features, 10 evaluation episodes.
+# "libero": the paper's LIBERO setting (a random one of the task's 50 initial states at every reset, 200-step
+# cap, no action repeat or frame stack, 128x128 images, 5 demos, exploration std 0.05, +5 reward per step of a
+# successful episode).
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
               "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter"},
@@ -67,6 +70,10 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
     "native": {"task_variation": None, "action_repeat": 1, "max_episode_steps": None, "learning_starts": 1000,
                "bc_steps": 10_000, "eval_every": 5000, "eval_episodes": 10, "bc_weight_mode": "qfilter",
                "features": "standardized"},
+    "libero": {"task_variation": None, "action_repeat": 1, "max_episode_steps": 200, "learning_starts": 6000,
+               "bc_steps": 50_000, "eval_every": 10_000, "eval_episodes": 50, "bc_weight_mode": "qfilter",
+               "features": "standardized", "num_demos": 5, "exploration_std": 0.05, "success_bonus": 5.0,
+               "frame_stack": 1, "image_size": 128},
 }
 
 
@@ -181,6 +188,8 @@ class TrainConfig:
     """Soft-update rate of the targets."""
     exploration_std: float = 0.1
     """Std of the Gaussian exploration noise."""
+    success_bonus: float = 0.0
+    """Added to every step's reward of an episode that ends in success (the paper's LIBERO setting: 5)."""
     target_policy_noise: float = 0.1
     """Std of the noise on the critic target's next action (target-policy smoothing; 0 turns it off)."""
     target_noise_clip: float = 0.3

@@ -1,6 +1,7 @@
 """Env suites behind one interface (:class:`Suite`), found by name.
 
-Built in: ``metaworld`` and ``gymnasium``. A package adds its own suite through the
+Built in: ``metaworld``, ``gymnasium`` and ``libero`` (LIBERO-Goal; installed by ``.ci/setup_libero.sh``).
+A package adds its own suite through the
 ``koi_sb3.suites`` entry point group, naming a :class:`Suite` subclass::
 
     # the package's pyproject.toml
@@ -15,7 +16,7 @@ Example:
     >>> get_suite("dmc")  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    ValueError: unknown suite 'dmc'; choose one of metaworld, gymnasium (or register one under ...)
+    ValueError: unknown suite 'dmc'; choose one of metaworld, gymnasium, libero (or register one under ...)
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ __all__ = ["ENTRY_POINT_GROUP", "Suite", "available_suites", "get_suite"]
 
 ENTRY_POINT_GROUP = "koi_sb3.suites"
 _BUILT_IN = {"metaworld": "koi_sb3.suites.metaworld:MetaWorldSuite",
-             "gymnasium": "koi_sb3.suites.gymnasium:GymnasiumSuite"}
+             "gymnasium": "koi_sb3.suites.gymnasium:GymnasiumSuite",
+             "libero": "koi_sb3.suites.libero:LiberoSuite"}
 
 
 def available_suites() -> list[str]:

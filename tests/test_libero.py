@@ -1,0 +1,72 @@
+"""The LIBERO suite (issue 17): real LIBERO-Goal envs, installed by .ci/setup_libero.sh from PyPI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from clitools import invoke
+
+from koi_sb3.config import config_for_protocol
+from koi_sb3.suites import get_suite
+from koi_sb3.suites.libero import LIBERO_GOAL_TASKS, PAPER_TASKS, LiberoEnv
+
+pytestmark = pytest.mark.libero
+
+
+@pytest.fixture(scope="module")
+def bowl_env():
+    env = LiberoEnv("put_the_bowl_on_the_plate", seed=0)
+    yield env
+    env.close()
+
+
+def test_env_resets_from_an_init_state_and_steps(bowl_env):
+    assert bowl_env.init_states.shape == (50, 79)
+    observation, info = bowl_env.reset(options={"init_state": 7})
+    assert info["init_state"] == 7 and observation.shape == bowl_env.observation_space.shape == (95,)
+    first = observation.copy()
+    again, _ = bowl_env.reset(options={"init_state": 7})
+    np.testing.assert_allclose(again, first, atol=1e-6)  # an init state is a fixed start
+    observation, reward, terminated, truncated, info = bowl_env.step(np.array([0, 0, -1, 0, 0, 0, -1], np.float32))
+    assert observation.shape == (95,) and not terminated and not truncated
+    assert info["is_success"] is False and np.isfinite(reward)
+    assert not np.allclose(observation[:39], first[:39])  # the arm moved
+
+
+def test_evaluation_env_cycles_through_all_init_states(bowl_env):
+    env = LiberoEnv("put_the_bowl_on_the_plate", cycle=True, seed=3)
+    seen = [env.reset()[1]["init_state"] for _ in range(50)]
+    env.close()
+    assert sorted(seen) == list(range(50))
+
+
+def test_suite_preset_and_pixels_plus_state():
+    config = config_for_protocol("libero", suite="libero", task=PAPER_TASKS[0], obs="pixels+state")
+    assert (config.max_episode_steps, config.action_repeat, config.frame_stack, config.image_size) == (200, 1, 1, 128)
+    assert (config.num_demos, config.exploration_std, config.success_bonus) == (5, 0.05, 5.0)
+    env = get_suite("libero").make_env(config)
+    observation, _ = env.reset()
+    assert observation["pixels"].shape == (3, 128, 128) and observation["pixels"].dtype == np.uint8
+    assert observation["state"].shape == (95,)
+    # Upright: the table (bottom rows) is brighter than the dark background behind the robot (top rows).
+    image = observation["pixels"].astype(float).mean(axis=0)
+    assert image[-32:].mean() > image[:32].mean()
+    env.close()
+
+
+def test_unknown_task_names_the_tasks():
+    with pytest.raises(ValueError, match="unknown LIBERO-Goal task 'put_the_bowl_on_the_sofa'; the tasks are: "):
+        get_suite("libero").check_task("put_the_bowl_on_the_sofa")
+    assert len(LIBERO_GOAL_TASKS) == 10 and set(PAPER_TASKS) <= set(LIBERO_GOAL_TASKS)
+
+
+def test_cli_dry_run_and_a_run_without_demos_says_where_they_come_from(tmp_path):
+    result = invoke("train", "--suite", "libero", "--task", "put_the_bowl_on_the_plate", "--dry-run")
+    assert result.exit_code == 0, result.output
+    config = json.loads(result.output)
+    assert config["suite"] == "libero" and config["protocol"] == "libero" and config["max_episode_steps"] == 200
+    out = tmp_path / "run"
+    result = invoke("train", "--suite", "libero", "--task", "put_the_bowl_on_the_plate", "--out", out)
+    assert result.exit_code == 2 and "no scripted expert" in result.output and not out.exists()
