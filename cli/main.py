@@ -227,9 +227,9 @@ def collect(
     frames: Annotated[bool, typer.Option(help="With --env --policy: store 84x84 renders (for --semantic vlm or "
                                          "uvd on frames, and flow motion).")] = False,
     task_seed: Annotated[int, typer.Option(help=HELP["task_seed"])] = 0,
-    image_size: Annotated[int, typer.Option(help="Side of the recorded frames in pixels (the Meta-World expert's, "
-                                            "or --frames'): the training run's image_size for --obs pixels (the "
-                                            "paper's 84).")] = 84,
+    image_size: Annotated[int | None, typer.Option(help="Side of the recorded frames in pixels (the suite expert's, "
+                                                   "or --frames'): the training run's image_size for --obs pixels. "
+                                                   "Default: the protocol's (Meta-World 84, LIBERO 128).")] = None,
     max_steps: Annotated[int, typer.Option(help="Step limit of a Meta-World expert episode (cut at success + "
                                            "margin).")] = 500,
     success_margin: Annotated[int, typer.Option(help="Steps kept after the first success (Meta-World).")] = 10,
@@ -275,9 +275,11 @@ def collect(
                          "--minari DATASET")
     else:
         source = f"policy {policy}"
-    if image_size < 8:
-        raise ValueError(f"--image-size must be at least 8 pixels, got {image_size}")
-    values: dict[str, Any] = {"task_seed": task_seed, "image_size": image_size}
+    values: dict[str, Any] = {"task_seed": task_seed}
+    if image_size is not None:
+        if image_size < 8:
+            raise ValueError(f"--image-size must be at least 8 pixels, got {image_size}")
+        values["image_size"] = image_size
     if action_repeat is not None:
         values["action_repeat"] = action_repeat
     if max_episode_steps is not None:

@@ -62,11 +62,33 @@ def test_unknown_task_names_the_tasks():
     assert len(LIBERO_GOAL_TASKS) == 10 and set(PAPER_TASKS) <= set(LIBERO_GOAL_TASKS)
 
 
-def test_cli_dry_run_and_a_run_without_demos_says_where_they_come_from(tmp_path):
+def test_cli_dry_run_shows_the_libero_preset():
     result = invoke("train", "--suite", "libero", "--task", "put_the_bowl_on_the_plate", "--dry-run")
     assert result.exit_code == 0, result.output
     config = json.loads(result.output)
     assert config["suite"] == "libero" and config["protocol"] == "libero" and config["max_episode_steps"] == 200
-    out = tmp_path / "run"
-    result = invoke("train", "--suite", "libero", "--task", "put_the_bowl_on_the_plate", "--out", out)
-    assert result.exit_code == 2 and "no scripted expert" in result.output and not out.exists()
+
+
+def test_scripted_expert_puts_the_bowl_on_the_plate_with_subgoal_flags(tmp_path):
+    from koi_sb3.demos import load_demos
+    from koi_sb3.suites.libero import collect_expert_demos
+
+    demos = collect_expert_demos("put_the_bowl_on_the_plate", 1, tmp_path / "demos.npz", image_size=32)
+    demo = load_demos(tmp_path / "demos.npz")[0]
+    assert demo.num_steps <= 200 and demo.infos["is_success"][-1] == 1.0
+    assert demo.frames.shape == (demo.num_states, 32, 32, 3) and demo.observations.shape[1] == 95
+    grasped, above = demo.infos["grasped"], demo.infos["above_target"]
+    assert grasped.any() and above.any()
+    assert np.argmax(grasped) <= np.argmax(above) < np.argmax(demo.infos["is_success"])
+    assert demos[0].num_steps == demo.num_steps
+
+
+def test_cli_collects_libero_expert_demos_and_refuses_a_task_without_expert(tmp_path):
+    out = tmp_path / "demos"
+    result = invoke("collect", "--suite", "libero", "--task", "put_the_bowl_on_the_stove", "--episodes", "1",
+                    "--image-size", "32", "--out", out)
+    assert result.exit_code == 0, result.output
+    assert "wrote 1 demo(s) of put_the_bowl_on_the_stove" in result.output
+    result = invoke("train", "--suite", "libero", "--task", "put_the_wine_bottle_on_top_of_the_cabinet",
+                    "--out", tmp_path / "run")
+    assert result.exit_code == 2 and "no scripted expert" in result.output and not (tmp_path / "run").exists()

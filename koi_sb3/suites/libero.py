@@ -30,8 +30,10 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.wrappers import TimeLimit
 
+from koi_sb3.demos import Demonstration, save_demos
 from koi_sb3.pixels import PixelObservation
 from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, Suite
+from koi_sb3.suites.libero_experts import FLAG_SPECS, TASK_SPECS, PickPlaceExpert, subgoal_flags
 
 if TYPE_CHECKING:
     from koi_sb3.config import TrainConfig
@@ -114,8 +116,9 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
     The observation is ``robot0_proprio-state`` followed by ``object-state`` (95 values for
     the paper's tasks). ``reset`` starts from one of the task's 50 initial states: drawn with
     the env's generator, or with ``cycle`` each once in an order shuffled by the reset seed.
-    ``info["is_success"]`` is ``check_success()``; ``render()`` returns the ``agentview``
-    camera upright when ``camera_size`` is set.
+    ``info["is_success"]`` is ``check_success()``, and for the paper's tasks ``grasped`` and
+    ``above_target`` mark the subgoals (:func:`koi_sb3.suites.libero_experts.subgoal_flags`);
+    ``render()`` returns the ``agentview`` camera upright when ``camera_size`` is set.
     """
 
     metadata = {"render_modes": ["rgb_array"]}  # noqa: RUF012 (gymnasium's convention)
@@ -142,6 +145,8 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
         self._order: list[int] = []
         self._last: dict[str, np.ndarray] = {}
         self.init_index = 0
+        self.flag_spec = FLAG_SPECS.get(task)
+        self._start_height = 0.0
         self._np_random, _ = gym.utils.seeding.np_random(seed)
         self.observation_space = spaces.Box(-np.inf, np.inf, (self._state_size(),), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (7,), dtype=np.float32)
@@ -167,12 +172,27 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
             self.init_index = int(self.np_random.integers(len(self.init_states)))
         self.env.reset()
         observation = self.env.set_init_state(self.init_states[self.init_index])
+        if self.flag_spec is not None:
+            self._start_height = float(observation[f"{self.flag_spec.obj}_pos"][2])
         return self._state(observation), {"init_state": self.init_index}
+
+    @property
+    def raw_observation(self) -> dict[str, np.ndarray]:
+        """LIBERO's last observation dict (object poses by name: what a scripted expert reads)."""
+        return self._last
+
+    @property
+    def simulation_env(self) -> Any:
+        """The robosuite env underneath (its ``sim`` changes at every hard reset)."""
+        return self.env.env
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         observation, reward, _, info = self.env.step(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
         success = bool(self.env.check_success())
-        return self._state(observation), float(reward), False, False, {**info, "is_success": success}
+        info = {**info, "is_success": success}
+        if self.flag_spec is not None:
+            info.update(subgoal_flags(self.env.env, self.flag_spec, observation, self._start_height))
+        return self._state(observation), float(reward), False, False, info
 
     def render(self) -> np.ndarray | None:
         if self.camera_size is None:
@@ -194,9 +214,27 @@ class LiberoSuite(Suite):
     name = "libero"
     protocols = ("libero",)
     observation_modes = ("state", "pixels+state")
+    has_expert = True  # for the tasks of libero_experts.TASK_SPECS; `check` refuses the others without demos
 
     def check_task(self, task: str) -> None:
         check_task(task)
+
+    def check(self, config: TrainConfig) -> None:
+        super().check(config)
+        if config.demos is None and config.task not in TASK_SPECS:
+            raise ValueError(f"LIBERO task {config.task!r} has no scripted expert (only "
+                             f"{', '.join(TASK_SPECS)}): give `demos` (koi-sb3 collect --hdf5 with LIBERO's own "
+                             "demos, or --policy)")
+
+    def record_expert_demos(self, config: TrainConfig, episodes: int,
+                            out: str | os.PathLike[str]) -> list[Demonstration]:
+        return collect_expert_demos(config.task, episodes, out, image_size=config.image_size,
+                                    max_steps=config.max_episode_steps or 200)
+
+    def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
+        if config.semantic_flags:
+            return tuple(config.semantic_flags)
+        return ("grasped", "above_target", "is_success") if config.task in FLAG_SPECS else ("is_success",)
 
     def make_env(self, config: TrainConfig, *, evaluation: bool = False) -> gym.Env[Any, Any]:
         pixels = config.obs != "state"
@@ -211,6 +249,63 @@ class LiberoSuite(Suite):
 
     def task_description(self, task: str) -> str:
         return task.replace("_", " ")
+
+
+def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], *, image_size: int | None = 128,
+                         max_steps: int = 200, success_margin: int = 5, max_failures: int = 5) -> list[Demonstration]:
+    """Record ``episodes`` successful scripted-expert demos (demo k from init state k) into ``out`` (.npz).
+
+    Frames are the upright ``agentview`` camera at ``image_size`` (None records none); the
+    episode is cut ``success_margin`` steps after the first success. Infos keep ``is_success``,
+    ``grasped`` and ``above_target`` per step. The file is written once, at the end.
+    """
+    if task not in TASK_SPECS:
+        raise ValueError(f"LIBERO task {task!r} has no scripted expert; the experts are for {', '.join(TASK_SPECS)}")
+    if not 1 <= episodes <= 50:
+        raise ValueError(f"`episodes` must be between 1 and 50 (one per init state), got {episodes}")
+    env = LiberoEnv(task, camera_size=image_size)
+    demos: list[Demonstration] = []
+    failures = 0
+    try:
+        for init in range(50):
+            demo = _expert_episode(env, init, max_steps, success_margin)
+            failures = 0 if demo is not None else failures + 1
+            if demo is not None:
+                demos.append(demo)
+            if len(demos) == episodes or failures == max_failures:
+                break
+    finally:
+        env.close()
+    if len(demos) < episodes:
+        raise RuntimeError(f"the scripted expert of {task} succeeded {len(demos)} times before failing {failures} "
+                           f"times in a row within {max_steps} steps; {episodes} demos were asked for")
+    save_demos(Path(out), demos)
+    return demos
+
+
+def _expert_episode(env: LiberoEnv, init: int, max_steps: int, success_margin: int) -> Demonstration | None:
+    observation, _ = env.reset(options={"init_state": init})
+    expert = PickPlaceExpert(TASK_SPECS[env.task], env.simulation_env)
+    observations, actions, frames = [observation], [], [env.render()]
+    infos: dict[str, list[float]] = {"is_success": [], "grasped": [], "above_target": []}
+    first_success: int | None = None
+    for t in range(max_steps):
+        action = expert(env.raw_observation)
+        observation, _, _, _, info = env.step(action)
+        observations.append(observation)
+        actions.append(action)
+        frames.append(env.render())
+        for key in infos:
+            infos[key].append(float(info.get(key, 0.0)))
+        if first_success is None and info["is_success"]:
+            first_success = t
+        if first_success is not None and t >= first_success + success_margin:
+            break
+    if first_success is None:
+        return None
+    return Demonstration(np.asarray(observations, dtype=np.float64), np.asarray(actions, dtype=np.float64),
+                         frames=None if frames[0] is None else np.asarray(frames, dtype=np.uint8),
+                         infos={key: np.asarray(values) for key, values in infos.items()})
 
 
 def _main(argv: list[str]) -> int:

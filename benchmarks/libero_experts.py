@@ -1,0 +1,49 @@
+"""How often the scripted LIBERO experts succeed: every init state of each task, within the 200-step cap.
+
+    python benchmarks/libero_experts.py     # about 6 minutes on 2 cores
+
+Writes docs/results/libero_experts.json and prints a table (success rate, steps to success).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from cost import machine  # noqa: E402
+
+from koi_sb3.suites.libero import LiberoEnv, _expert_episode  # noqa: E402
+from koi_sb3.suites.libero_experts import TASK_SPECS  # noqa: E402
+
+
+def main() -> None:
+    started = time.perf_counter()
+    results = []
+    for task in TASK_SPECS:
+        env = LiberoEnv(task)
+        steps = []
+        for init in range(len(env.init_states)):
+            demo = _expert_episode(env, init, max_steps=200, success_margin=0)
+            steps.append(None if demo is None else demo.num_steps)
+        env.close()
+        done = [s for s in steps if s is not None]
+        results.append({"task": task, "init_states": len(steps), "successes": len(done),
+                        "steps_median": float(np.median(done)) if done else None,
+                        "steps_max": max(done) if done else None, "steps": steps})
+    record = {"machine": machine(), "command": "python benchmarks/libero_experts.py", "date": time.strftime("%Y-%m-%d"),
+              "seconds": round(time.perf_counter() - started), "results": results}
+    (REPO / "docs" / "results" / "libero_experts.json").write_text(json.dumps(record, indent=2) + "\n")
+    print("| task | success (init states) | steps to success: median / max |\n|---|---|---|")
+    for row in results:
+        success = f"{row['successes']}/{row['init_states']}"
+        print(f"| {row['task']} | {success} | {row['steps_median']} / {row['steps_max']} |")
+
+
+if __name__ == "__main__":
+    main()
