@@ -39,7 +39,7 @@ TASK_SPECS: dict[str, PickPlaceSpec] = {
     "put_the_bowl_on_the_plate": PickPlaceSpec("akita_black_bowl_1", target_obj="plate_1"),
     "put_the_bowl_on_the_stove": PickPlaceSpec("akita_black_bowl_1", target_site="flat_stove_1_cook_region"),
 }
-# Subgoal flags without an expert (yet): the wine bottle stands where the arm cannot reach down to it from above.
+# Subgoal flags without an expert (yet): approached from above, the hand does not get down to the wine bottle.
 FLAG_SPECS: dict[str, PickPlaceSpec] = {
     **TASK_SPECS,
     "put_the_wine_bottle_on_top_of_the_cabinet": PickPlaceSpec("wine_bottle_1",
