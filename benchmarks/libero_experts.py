@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 from cost import machine  # noqa: E402
 
-from koi_sb3.suites.libero import LiberoEnv, _expert_episode  # noqa: E402
+from koi_sb3.suites.libero import LiberoEnv, expert_episode  # noqa: E402
 from koi_sb3.suites.libero_experts import TASK_SPECS  # noqa: E402
 
 
@@ -29,7 +29,7 @@ def main() -> None:
         env = LiberoEnv(task)
         steps = []
         for init in range(len(env.init_states)):
-            demo = _expert_episode(env, init, max_steps=200, success_margin=0)
+            demo = expert_episode(env, init, max_steps=200, success_margin=0)
             steps.append(None if demo is None else demo.num_steps)
         env.close()
         done = [s for s in steps if s is not None]

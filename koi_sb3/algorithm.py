@@ -66,8 +66,7 @@ from koi_sb3.pixel_buffer import FrameStackReplayBuffer
 from koi_sb3.pixels import PIXELS_KEY, random_shift
 from koi_sb3.precision import autocast, resolve_precision
 
-__all__ = ["BC_WEIGHT_MODES", "KOIDDPG", "concatenate_observations", "concatenate_samples", "discounted_returns",
-           "straight_through_clamp"]
+__all__ = ["BC_WEIGHT_MODES", "KOIDDPG", "concatenate_samples", "discounted_returns", "straight_through_clamp"]
 
 SelfKOIDDPG = TypeVar("SelfKOIDDPG", bound="KOIDDPG")
 
@@ -91,13 +90,6 @@ def concatenate_samples(first: ReplayBufferSamples, second: ReplayBufferSamples)
     """Two batches of transitions as one, row-wise (fields that are None in either stay None)."""
     fields: Any = (None if a is None or b is None else th.cat([a, b]) for a, b in zip(first, second, strict=True))
     return ReplayBufferSamples(*fields)
-
-
-def concatenate_observations(first: Any, second: Any) -> Any:
-    """Two observation batches as one (tensors, or dicts of tensors with the same keys)."""
-    if isinstance(first, dict):
-        return {key: th.cat([first[key].float(), second[key].float()]) for key in first}
-    return th.cat([first.float(), second.float()])
 
 
 def _batch_size(observations: Any) -> int:
@@ -521,7 +513,7 @@ class KOIDDPG(DDPG):
             if self.pixels:  # the replay batch is already encoded (reuse_outputs): only the demo rows are new
                 actions, demo_predictions = self.actor(observations).float(), self.actor(demo_observations).float()
             else:
-                outputs = self.actor(concatenate_observations(observations, demo_observations)).float()
+                outputs = self.actor(th.cat([observations, demo_observations])).float()
                 actions, demo_predictions = outputs[:batch], outputs[batch:]
         else:
             actions = self.actor(observations).float()

@@ -145,16 +145,11 @@ class FrameStackReplayBuffer(EpisodeRewardReplayBuffer):
 
     def next_observations_at(self, rows: np.ndarray, env_indices: np.ndarray) -> Any:
         rows, env_indices = np.asarray(rows), np.asarray(env_indices)
-        newest = np.empty((len(rows), CHANNELS, *self.frames.shape[3:]), dtype=np.uint8)
-        for index, (row, env_index) in enumerate(zip(rows.tolist(), env_indices.tolist(), strict=True)):
-            final = self.final_frames.get((row, env_index))
-            if final is not None:
-                newest[index] = final
-            elif self.episode_steps[(row + 1) % self.buffer_size, env_index] == self.episode_steps[row, env_index] + 1:
-                newest[index] = self.frames[(row + 1) % self.buffer_size, env_index]
-            else:
-                raise ValueError(f"slot ({row}, {env_index}) is not the end of a stored episode and the step after "
-                                 "it is not stored yet")
+        # The step after a slot is the next row, except where the slot ended its episode (done).
+        following = (rows + 1) % self.buffer_size
+        newest = self.frames[following, env_indices]
+        for index in np.flatnonzero(self.dones[rows, env_indices]):
+            newest[index] = self.final_frames[(int(rows[index]), int(env_indices[index]))]
         # Ages 1 .. stack - 1 of the next stack are ages 0 .. stack - 2 of this slot's.
         older = self._stack(rows, env_indices, np.arange(self.stack - 2, -1, -1))
         pixels = np.concatenate([older, newest], axis=1)

@@ -38,7 +38,8 @@ from koi_sb3.suites.libero_experts import FLAG_SPECS, TASK_SPECS, PickPlaceExper
 if TYPE_CHECKING:
     from koi_sb3.config import TrainConfig
 
-__all__ = ["LIBERO_GOAL_TASKS", "PAPER_TASKS", "LiberoEnv", "LiberoSuite", "import_libero"]
+__all__ = ["LIBERO_GOAL_TASKS", "PAPER_TASKS", "LiberoEnv", "LiberoSuite", "collect_expert_demos", "expert_episode",
+           "import_libero"]
 
 # LIBERO-Goal's ten tasks (its benchmark order); the paper runs the first three of PAPER_TASKS.
 LIBERO_GOAL_TASKS: tuple[str, ...] = (
@@ -268,7 +269,7 @@ def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], 
     failures = 0
     try:
         for init in range(50):
-            demo = _expert_episode(env, init, max_steps, success_margin)
+            demo = expert_episode(env, init, max_steps, success_margin)
             failures = 0 if demo is not None else failures + 1
             if demo is not None:
                 demos.append(demo)
@@ -283,7 +284,9 @@ def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], 
     return demos
 
 
-def _expert_episode(env: LiberoEnv, init: int, max_steps: int, success_margin: int) -> Demonstration | None:
+def expert_episode(env: LiberoEnv, init: int, max_steps: int, success_margin: int) -> Demonstration | None:
+    """One scripted-expert episode from init state ``init``, cut ``success_margin`` steps after success; None if
+    it never succeeds within ``max_steps``."""
     observation, _ = env.reset(options={"init_state": init})
     expert = PickPlaceExpert(TASK_SPECS[env.task], env.simulation_env)
     observations, actions, frames = [observation], [], [env.render()]
