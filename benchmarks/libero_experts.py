@@ -1,5 +1,7 @@
 """How often the scripted LIBERO experts succeed: every init state of each task, within the 200-step cap.
 
+Each episode runs to the cap, so the table also says whether the goal still holds at the last step.
+
     python benchmarks/libero_experts.py     # about 6 minutes on 2 cores
 
 Writes docs/results/libero_experts.json and prints a table (success rate, steps to success).
@@ -27,22 +29,26 @@ def main() -> None:
     results = []
     for task in TASK_SPECS:
         env = LiberoEnv(task)
-        steps = []
+        steps, held = [], 0
         for init in range(len(env.init_states)):
-            demo = expert_episode(env, init, max_steps=200, success_margin=0)
-            steps.append(None if demo is None else demo.num_steps)
+            demo = expert_episode(env, init, max_steps=200, success_margin=200)  # on to the cap after success
+            success = None if demo is None else demo.infos["is_success"]
+            steps.append(None if success is None else int(np.argmax(success)) + 1)
+            held += int(success is not None and success[-1] == 1.0)
         env.close()
         done = [s for s in steps if s is not None]
-        results.append({"task": task, "init_states": len(steps), "successes": len(done),
+        results.append({"task": task, "init_states": len(steps), "successes": len(done), "held_at_cap": held,
                         "steps_median": float(np.median(done)) if done else None,
                         "steps_max": max(done) if done else None, "steps": steps})
     record = {"machine": machine(), "command": "python benchmarks/libero_experts.py", "date": time.strftime("%Y-%m-%d"),
               "seconds": round(time.perf_counter() - started), "results": results}
     (REPO / "docs" / "results" / "libero_experts.json").write_text(json.dumps(record, indent=2) + "\n")
-    print("| task | success (init states) | steps to success: median / max |\n|---|---|---|")
+    print("| task | success (init states) | steps to success: median / max | goal holds at step 200 |")
+    print("|---|---|---|---|")
     for row in results:
         success = f"{row['successes']}/{row['init_states']}"
-        print(f"| {row['task']} | {success} | {row['steps_median']} / {row['steps_max']} |")
+        held = f"{row['held_at_cap']}/{row['init_states']}"
+        print(f"| {row['task']} | {success} | {row['steps_median']} / {row['steps_max']} | {held} |")
 
 
 if __name__ == "__main__":

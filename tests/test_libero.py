@@ -69,11 +69,12 @@ def test_cli_dry_run_shows_the_libero_preset():
     assert config["suite"] == "libero" and config["protocol"] == "libero" and config["max_episode_steps"] == 200
 
 
-def test_scripted_expert_puts_the_bowl_on_the_plate_with_subgoal_flags(tmp_path):
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_scripted_expert_succeeds_on_each_paper_task_with_subgoal_flags(tmp_path, task):
     from koi_sb3.demos import load_demos
     from koi_sb3.suites.libero import collect_expert_demos
 
-    demos = collect_expert_demos("put_the_bowl_on_the_plate", 1, tmp_path / "demos.npz", image_size=32)
+    demos = collect_expert_demos(task, 1, tmp_path / "demos.npz", image_size=32)
     demo = load_demos(tmp_path / "demos.npz")[0]
     assert demo.num_steps <= 200 and demo.infos["is_success"][-1] == 1.0
     assert demo.frames.shape == (demo.num_states, 32, 32, 3) and demo.observations.shape[1] == 95
@@ -89,6 +90,6 @@ def test_cli_collects_libero_expert_demos_and_refuses_a_task_without_expert(tmp_
                     "--image-size", "32", "--out", out)
     assert result.exit_code == 0, result.output
     assert "wrote 1 demo(s) of put_the_bowl_on_the_stove" in result.output
-    result = invoke("train", "--suite", "libero", "--task", "put_the_wine_bottle_on_top_of_the_cabinet",
+    result = invoke("train", "--suite", "libero", "--task", "turn_on_the_stove",
                     "--out", tmp_path / "run")
     assert result.exit_code == 2 and "no scripted expert" in result.output and not (tmp_path / "run").exists()

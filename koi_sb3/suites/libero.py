@@ -33,7 +33,7 @@ from gymnasium.wrappers import TimeLimit
 from koi_sb3.demos import Demonstration, save_demos
 from koi_sb3.pixels import PixelObservation
 from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, Suite
-from koi_sb3.suites.libero_experts import FLAG_SPECS, TASK_SPECS, PickPlaceExpert, subgoal_flags
+from koi_sb3.suites.libero_experts import TASK_SPECS, PickPlaceExpert, subgoal_flags
 
 if TYPE_CHECKING:
     from koi_sb3.config import TrainConfig
@@ -146,7 +146,7 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
         self._order: list[int] = []
         self._last: dict[str, np.ndarray] = {}
         self.init_index = 0
-        self.flag_spec = FLAG_SPECS.get(task)
+        self.flag_spec = TASK_SPECS.get(task)
         self._start_height = 0.0
         self._np_random, _ = gym.utils.seeding.np_random(seed)
         self.observation_space = spaces.Box(-np.inf, np.inf, (self._state_size(),), dtype=np.float32)
@@ -235,7 +235,7 @@ class LiberoSuite(Suite):
     def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
         if config.semantic_flags:
             return tuple(config.semantic_flags)
-        return ("grasped", "above_target", "is_success") if config.task in FLAG_SPECS else ("is_success",)
+        return ("grasped", "above_target", "is_success") if config.task in TASK_SPECS else ("is_success",)
 
     def make_env(self, config: TrainConfig, *, evaluation: bool = False) -> gym.Env[Any, Any]:
         pixels = config.obs != "state"

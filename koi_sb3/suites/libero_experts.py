@@ -4,7 +4,8 @@ An expert is a state machine on the object's and the target's poses, acting with
 OSC_POSE controller (position deltas of up to 5 cm per step, yaw, gripper): above the grasp
 point, descend, close, lift, carry above the target, lower, open. The bowl is taken by the
 rim on the robot-facing side with the gripper turned 90 degrees (grasping it from the side
-that faces away leaves the arm stretched to a singularity above the plate).
+that faces away leaves the arm stretched to a singularity above the plate); the wine bottle
+by its neck from above.
 
 Example:
     >>> spec = TASK_SPECS["put_the_bowl_on_the_plate"]
@@ -38,12 +39,12 @@ class PickPlaceSpec:
 TASK_SPECS: dict[str, PickPlaceSpec] = {
     "put_the_bowl_on_the_plate": PickPlaceSpec("akita_black_bowl_1", target_obj="plate_1"),
     "put_the_bowl_on_the_stove": PickPlaceSpec("akita_black_bowl_1", target_site="flat_stove_1_cook_region"),
-}
-# Subgoal flags without an expert (yet): approached from above, the hand does not get down to the wine bottle.
-FLAG_SPECS: dict[str, PickPlaceSpec] = {
-    **TASK_SPECS,
+    # The bottle by its neck from above: 12.5 cm above its base the fingers close on the neck with the palm
+    # just clear of its top (lower, the palm lands on the bottle's top and the hand stops there).
     "put_the_wine_bottle_on_top_of_the_cabinet": PickPlaceSpec("wine_bottle_1",
-                                                               target_site="wooden_cabinet_1_top_region"),
+                                                               target_site="wooden_cabinet_1_top_side",
+                                                               grasp_offset=(0.0, 0.0, 0.125), yaw=0.0,
+                                                               carry_height=0.08, release_height=0.02),
 }
 
 
