@@ -93,3 +93,42 @@ def test_cli_collects_libero_expert_demos_and_refuses_a_task_without_expert(tmp_
     result = invoke("train", "--suite", "libero", "--task", "turn_on_the_stove",
                     "--out", tmp_path / "run")
     assert result.exit_code == 2 and "no scripted expert" in result.output and not (tmp_path / "run").exists()
+
+
+def test_key_states_on_a_libero_demo_from_flags_indices_and_a_vlm(tmp_path):
+    """The three semantic sources on a recorded wine-bottle demo: the BDDL subgoal flags, manual
+    indices, and the VLM source on the demo's rendered frames (a real server on loopback)."""
+    from dataclasses import replace
+
+    from vlm_server import ScriptedServer
+
+    from koi_sb3.pipeline import key_states_for
+    from koi_sb3.suites.libero import collect_expert_demos
+
+    task = "put_the_wine_bottle_on_top_of_the_cabinet"
+    demo = collect_expert_demos(task, 1, tmp_path / "demos.npz", image_size=32)[0]
+    config = config_for_protocol("libero", suite="libero", task=task, semantic="info")
+    flags = key_states_for(config, [demo])[0]
+    first = [int(np.argmax(demo.infos[name])) + 1 for name in ("grasped", "above_target", "is_success")]
+    assert flags.semantic == tuple(first) and flags.motion_source["source"] == "flow"
+
+    manual = key_states_for(replace(config, semantic="manual", semantic_indices=(10, 40)), [demo])[0]
+    assert manual.semantic == (10, 40)
+
+    pytest.importorskip("openai")
+    answers = [json.dumps({"subgoals": ["grasp the bottle", "the bottle is on the cabinet"]}),
+               json.dumps({"frames": [2, 6]})]
+    server = ScriptedServer([("json", answer) for answer in answers])
+    try:
+        vlm_config = replace(config, semantic="vlm", vlm_model="test-model", vlm_base_url=server.url,
+                             vlm_cache_dir=str(tmp_path / "cache"))
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setenv("OPENAI_API_KEY", "sk-test")
+            chosen = key_states_for(vlm_config, [demo])[0]
+    finally:
+        server.close()
+    decompose, select = server.requests
+    assert "put the wine bottle on top of the cabinet" in decompose["messages"][0]["content"]
+    images = [part for part in select["messages"][0]["content"] if part["type"] == "image_url"]
+    assert len(images) >= 7 and chosen.semantic_source["source"] == "vlm"
+    assert len(chosen.semantic) == 2 and 0 < chosen.semantic[0] < chosen.semantic[1] <= demo.num_steps
