@@ -137,6 +137,12 @@ class KOIDDPG(DDPG):
         critic_warmup_steps: env steps after ``learning_starts`` during which only the critic
             is updated, so that the Q-filter compares values the critic has learned rather
             than a random critic's (not in the paper; 0 updates both from the start).
+        conservative_weight: ``w`` of a CQL-style term ``w * mean(Q_k(s, pi(s)) - Q_k(s, a))`` added to
+            the critic loss for every head ``k`` (``a``: the replay batch's actions; ``pi(s)`` held
+            fixed): Q is pushed down at the actor's own actions and up at the actions taken (the
+            two cancel where they coincide), so the critic rates an action of the actor's that the
+            data has not shown good below the actions it has seen (Kumar et al. 2020; not in the
+            public code; 0 turns it off).
         target_policy_noise, target_noise_clip: the critic target's next action is
             ``clip(pi_target(s') + clip(N(0, noise), -clip, clip), -1, 1)`` (target-policy
             smoothing; the public code's 0.1 and 0.3; SB3's DDPG turns it off with clip 0).
@@ -194,6 +200,7 @@ class KOIDDPG(DDPG):
         actor_noise_std: float | None = None,
         random_warmup: bool = False,
         critic_warmup_steps: int = 0,
+        conservative_weight: float = 0.0,
         target_policy_noise: float = 0.1,
         target_noise_clip: float = 0.3,
         diagnostics_every: int = 5000,
@@ -232,6 +239,8 @@ class KOIDDPG(DDPG):
             raise ValueError(f"`critic_warmup_steps` must be >= 0, got {critic_warmup_steps}")
         if exploration_std < 0:
             raise ValueError(f"`exploration_std` must be >= 0, got {exploration_std}")
+        if conservative_weight < 0:
+            raise ValueError(f"`conservative_weight` must be >= 0, got {conservative_weight}")
         if target_policy_noise < 0 or target_noise_clip < 0:
             raise ValueError(f"`target_policy_noise` and `target_noise_clip` must be >= 0, got "
                              f"{target_policy_noise} and {target_noise_clip}")
@@ -272,6 +281,7 @@ class KOIDDPG(DDPG):
         self.actor_noise_std = exploration_std if actor_noise_std is None else actor_noise_std
         self.random_warmup = random_warmup
         self.critic_warmup_steps = critic_warmup_steps
+        self.conservative_weight = conservative_weight
         # DDPG's __init__ sets both to 0 (no smoothing); TD3's train() reads them.
         self.target_policy_noise = target_policy_noise
         self.target_noise_clip = target_noise_clip
@@ -539,6 +549,19 @@ class KOIDDPG(DDPG):
             stats["bc_loss"] = bc_loss.item()
         return loss, stats
 
+    def conservative_penalty(self, observations: th.Tensor, q_data: Sequence[th.Tensor]) -> th.Tensor:
+        """``sum_k mean(Q_k(s, pi(s)) - Q_k(s, a))`` for ``conservative_weight``; ``q_data``: each head's ``Q_k(s, a)``.
+
+        Example:
+            >>> model.conservative_penalty(obs, model.critic(obs, actions)).shape  # doctest: +SKIP
+            torch.Size([])
+        """
+        with th.no_grad():
+            policy_actions = self.actor(observations)
+        with self._autocast():
+            q_policy = self.critic(observations, policy_actions)
+        return th.stack([(qp.float() - qd.float()).mean() for qp, qd in zip(q_policy, q_data, strict=True)]).sum()
+
     def target_actions(self, next_observations: th.Tensor) -> th.Tensor:
         """The critic target's next actions, ``clip(pi_target(s') + clip(N(0, noise), -c, c), -1, 1)``."""
         actions = self.actor_target(next_observations)
@@ -645,6 +668,9 @@ class KOIDDPG(DDPG):
             current_q_values = self.critic(replay_data.observations, replay_data.actions)
         critic_loss = th.stack([F.mse_loss(q.float(), target_q_values) for q in current_q_values]).sum()
         critic_losses.append(critic_loss.item())
+        if self.conservative_weight > 0:
+            critic_loss = critic_loss + self.conservative_weight * self.conservative_penalty(
+                replay_data.observations, current_q_values)
         self.critic.optimizer.zero_grad()
         critic_loss.backward()
         self.critic.optimizer.step()

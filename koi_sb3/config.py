@@ -209,6 +209,9 @@ class TrainConfig:
     """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0
     """Env steps after learning_starts with critic-only updates (not in the paper)."""
+    conservative_weight: float = 0.0
+    """CQL-style term w * (Q(s, pi(s)) - Q(s, a)) in the critic loss: Q down at the actor's own actions, up at the
+    actions taken (not in the public code; docs/benchmarks.md)."""
     bc_loss_form: BCLossForm = "gaussian-nll"
     """BC term: gaussian-nll (public code) or norm (the paper's ||a_d - pi(s_d)||)."""
     precision: Precision = "fp32"

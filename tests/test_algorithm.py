@@ -539,3 +539,32 @@ def test_adam_runs_its_fused_kernel_unless_told_otherwise(cartpole_demo):
     sgd = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo],
                   policy_kwargs={"optimizer_class": th.optim.SGD}, **SMALL)
     assert isinstance(sgd.actor.optimizer, th.optim.SGD)
+
+
+def test_conservative_penalty_is_q_at_the_actor_minus_q_at_the_data_and_pushes_them_apart(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], conservative_weight=1.0,
+                    **SMALL)
+    observations = th.randn((64, 4), generator=th.Generator().manual_seed(0))
+    data_actions = th.rand((64, 1), generator=th.Generator().manual_seed(1)) * 2 - 1
+    q_data = model.critic(observations, data_actions)
+    with th.no_grad():
+        q_actor = model.critic(observations, model.actor(observations))
+    expected = sum((qa - qd).mean() for qa, qd in zip(q_actor, q_data, strict=True))
+    penalty = model.conservative_penalty(observations, q_data)
+    assert penalty.item() == pytest.approx(expected.item(), abs=1e-6)
+    penalty.backward()
+    assert all(p.grad is None for p in model.actor.parameters())  # the actor is held fixed
+
+    def gap() -> float:
+        with th.no_grad():
+            return float(model._q(observations, data_actions).mean() - model._q(observations,
+                                                                                 model.actor(observations)).mean())
+    before = gap()
+    for _ in range(50):
+        model.critic.optimizer.zero_grad()
+        model.conservative_penalty(observations, model.critic(observations, data_actions)).backward()
+        model.critic.optimizer.step()
+    assert gap() > before + 0.01  # Q rose at the data's actions relative to the actor's
+    model.learn(150)  # and the update path runs with it
+    with pytest.raises(ValueError, match="conservative_weight"):
+        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), conservative_weight=-1.0, **SMALL)

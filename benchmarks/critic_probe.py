@@ -1,0 +1,120 @@
+"""What a run's critic believes against what its policies get: Q against Monte-Carlo returns per policy.
+
+For a finished run (or one of its checkpoints), rolls out three deterministic policies on the
+run's evaluation env: the BC policy (``bc``), the actor (``actor``) and, for runs with BC
+proposals, the policy that acts and is evaluated (``proposals``: per state whichever of the
+two the critic rates higher). For each it reports the success rate, the run's own OT return
+(its demos, key states and reward scale), the critic's ``Q(s, a)`` of the actions taken (min
+over heads) and the discounted return those steps got to the episode's end. With rewards
+<= 0 the gap ``Q - MC`` above 0 is overestimation (a lower bound: the critic also counts
+what comes after the time limit). A critic that ranks the actor above BC while the actor's
+return is the lower one is the cause of a dip, not the reward.
+
+    python benchmarks/critic_probe.py RUN_DIR [RUN_DIR ...] --episodes 30 --name critic_probe
+
+Writes docs/results/NAME.json and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
+from cost import machine  # noqa: E402 (benchmarks/ is the script's folder)
+
+from koi_sb3.algorithm import KOIDDPG, discounted_returns  # noqa: E402
+from koi_sb3.demos import load_demos  # noqa: E402
+from koi_sb3.keystates import load_key_states  # noqa: E402
+from koi_sb3.pipeline import build_training_env, make_task_env  # noqa: E402
+from koi_sb3.run_dir import load_run_config  # noqa: E402
+from koi_sb3.wrapper import KOIRewardWrapper  # noqa: E402
+
+POLICIES = ("bc", "actor", "proposals")
+
+
+def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
+    """Per policy: success rate, OT return, mean Q of the actions taken, mean MC return, share of actor actions."""
+    config = load_run_config(run_dir)
+    demos = load_demos(run_dir / "demos.npz")
+    scale = json.loads((run_dir / "checkpoints" / "state.json").read_text())["reward_scale"]
+    model = KOIDDPG.load(run_dir / model_file, device="cpu")
+    reward = build_training_env(config, demos, load_key_states(run_dir / "keystates.json", demos), reward_scale=scale)
+    assert isinstance(reward, KOIRewardWrapper)  # state observations: the env computes the rewards
+    record: dict[str, Any] = {"run": str(run_dir), "model": model_file, "task": config.task, "episodes": episodes}
+    policies = POLICIES if model.bc_proposals else POLICIES[:2]
+    for policy in policies:
+        env = make_task_env(config, evaluation=True)
+        success, ot_returns, q_means, mc_means, actor_share = [], [], [], [], []
+        for _ in range(episodes):
+            observation, _ = env.reset()
+            states, q_values, chose_actor, done = [], [], [], False
+            info: dict[str, Any] = {}
+            while not done:
+                x = th.as_tensor(observation[None], dtype=th.float32)
+                with th.no_grad():
+                    actor_action, bc_action = model.actor(x), model.bc_actor(x)
+                    q_actor, q_bc = model._q(x, actor_action).item(), model._q(x, bc_action).item()
+                use_actor = {"bc": False, "actor": True, "proposals": q_actor >= q_bc}[policy]
+                q_values.append(q_actor if use_actor else q_bc)
+                chose_actor.append(use_actor)
+                action = (actor_action if use_actor else bc_action).numpy()[0]
+                observation, _, terminated, truncated, info = env.step(action)
+                states.append(np.asarray(observation, dtype=np.float64))
+                done = terminated or truncated
+            rewards = reward.episode_rewards(np.stack(states))["rewards"]
+            success.append(bool(info.get("is_success", info.get("success", False))))
+            ot_returns.append(float(rewards.sum()))
+            q_means.append(float(np.mean(q_values)))
+            mc_means.append(float(discounted_returns(rewards, model.gamma).mean()))
+            actor_share.append(float(np.mean(chose_actor)))
+        env.close()
+        record[policy] = {"success_rate": float(np.mean(success)), "ot_return": float(np.mean(ot_returns)),
+                          "q": float(np.mean(q_means)), "mc_return": float(np.mean(mc_means)),
+                          "overestimation": float(np.mean(q_means) - np.mean(mc_means)),
+                          "actor_share": float(np.mean(actor_share))}
+    reward.close()
+    return record
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories")
+    parser.add_argument("--model", default="final_model.zip", help="model file inside each run directory")
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--name", default="critic_probe", help="results file name in docs/results/")
+    args = parser.parse_args()
+    for run in args.runs:
+        if not (run / args.model).is_file():
+            parser.error(f"{run / args.model} does not exist (--model names a file inside each run directory)")
+    th.set_num_threads(1)
+    start = time.perf_counter()
+    records = [probe(run, args.model, args.episodes) for run in args.runs]
+    elapsed = time.perf_counter() - start
+    out = REPO / "docs" / "results" / f"{args.name}.json"
+    command = "python benchmarks/critic_probe.py " + " ".join(sys.argv[1:])
+    out.write_text(json.dumps({"command": command, "machine": machine(), "date": time.strftime("%Y-%m-%d"),
+                               "seconds": round(elapsed), "records": records}, indent=1) + "\n")
+    print("| run | policy | success | OT return | Q of actions taken | MC return | Q - MC | actor's share |")
+    print("|---|---|---|---|---|---|---|---|")
+    for record in records:
+        for policy in POLICIES:
+            if policy in record:
+                r = record[policy]
+                print(f"| {record['run']} | {policy} | {r['success_rate']:.2f} | {r['ot_return']:.2f} | {r['q']:.2f} | "
+                      f"{r['mc_return']:.2f} | {r['overestimation']:+.2f} | {r['actor_share']:.2f} |")
+    print(f"wrote {out} ({elapsed:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
