@@ -47,13 +47,15 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import obs_as_tensor, polyak_update
 from torch.nn import functional as F
 
-from koi_sb3.buffers import EpisodeRewardReplayBuffer
+from koi_sb3.buffers import EpisodeRewardReplayBuffer, discounted_returns
 from koi_sb3.choices import (
     BC_LOSS_FORMS,
     BC_WEIGHT_MODES,
+    CONSERVATIVE_FORMS,
     PRECISIONS,
     BCLossForm,
     BCWeightMode,
+    ConservativeForm,
     Precision,
     check_choice,
 )
@@ -96,21 +98,6 @@ def _batch_size(observations: Any) -> int:
     return int(next(iter(observations.values())).shape[0] if isinstance(observations, dict) else observations.shape[0])
 
 
-def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
-    """``(T,)`` discounted returns to the end of an episode: ``G_t = r_t + gamma G_{t+1}``, ``G_T = 0``.
-
-    Example:
-        >>> discounted_returns(np.array([-1.0, -1.0, -1.0]), 0.5).tolist()
-        [-1.75, -1.5, -1.0]
-    """
-    returns = np.zeros(len(rewards), dtype=np.float64)
-    running = 0.0
-    for t in range(len(rewards) - 1, -1, -1):
-        running = float(rewards[t]) + gamma * running
-        returns[t] = running
-    return returns
-
-
 class KOIDDPG(DDPG):
     """DDPG for online imitation from a behaviour-cloned start (the paper's learning paradigm).
 
@@ -143,6 +130,10 @@ class KOIDDPG(DDPG):
             two cancel where they coincide), so the critic rates an action of the actor's that the
             data has not shown good below the actions it has seen (Kumar et al. 2020; not in the
             public code; 0 turns it off).
+        conservative_form: ``"cql"`` (the term above) or ``"cal-ql"`` (Nakamoto et al. 2023: ``Q_k(s, pi(s))``
+            is replaced by ``max(Q_k(s, pi(s)), G(s))``, ``G(s)`` the discounted return the data got from
+            ``s`` to its episode's end, so Q at the actor's actions is pushed down only as far as the
+            returns the data has seen, and the critic's values stay on the returns' scale).
         target_policy_noise, target_noise_clip: the critic target's next action is
             ``clip(pi_target(s') + clip(N(0, noise), -clip, clip), -1, 1)`` (target-policy
             smoothing; the public code's 0.1 and 0.3; SB3's DDPG turns it off with clip 0).
@@ -201,6 +192,7 @@ class KOIDDPG(DDPG):
         random_warmup: bool = False,
         critic_warmup_steps: int = 0,
         conservative_weight: float = 0.0,
+        conservative_form: ConservativeForm = "cql",
         target_policy_noise: float = 0.1,
         target_noise_clip: float = 0.3,
         diagnostics_every: int = 5000,
@@ -239,6 +231,7 @@ class KOIDDPG(DDPG):
             raise ValueError(f"`critic_warmup_steps` must be >= 0, got {critic_warmup_steps}")
         if exploration_std < 0:
             raise ValueError(f"`exploration_std` must be >= 0, got {exploration_std}")
+        check_choice("conservative_form", conservative_form, CONSERVATIVE_FORMS)
         if conservative_weight < 0:
             raise ValueError(f"`conservative_weight` must be >= 0, got {conservative_weight}")
         if target_policy_noise < 0 or target_noise_clip < 0:
@@ -282,6 +275,7 @@ class KOIDDPG(DDPG):
         self.random_warmup = random_warmup
         self.critic_warmup_steps = critic_warmup_steps
         self.conservative_weight = conservative_weight
+        self.conservative_form = conservative_form
         # DDPG's __init__ sets both to 0 (no smoothing); TD3's train() reads them.
         self.target_policy_noise = target_policy_noise
         self.target_noise_clip = target_noise_clip
@@ -549,8 +543,11 @@ class KOIDDPG(DDPG):
             stats["bc_loss"] = bc_loss.item()
         return loss, stats
 
-    def conservative_penalty(self, observations: th.Tensor, q_data: Sequence[th.Tensor]) -> th.Tensor:
+    def conservative_penalty(self, observations: th.Tensor, q_data: Sequence[th.Tensor],
+                             floor: th.Tensor | None = None) -> th.Tensor:
         """``sum_k mean(Q_k(s, pi(s)) - Q_k(s, a))`` for ``conservative_weight``; ``q_data``: each head's ``Q_k(s, a)``.
+
+        ``floor`` ``(B, 1)`` (Cal-QL): ``max(Q_k(s, pi(s)), floor)`` in place of ``Q_k(s, pi(s))``.
 
         Example:
             >>> model.conservative_penalty(obs, model.critic(obs, actions)).shape  # doctest: +SKIP
@@ -559,8 +556,10 @@ class KOIDDPG(DDPG):
         with th.no_grad():
             policy_actions = self.actor(observations)
         with self._autocast():
-            q_policy = self.critic(observations, policy_actions)
-        return th.stack([(qp.float() - qd.float()).mean() for qp, qd in zip(q_policy, q_data, strict=True)]).sum()
+            q_policy = [q.float() for q in self.critic(observations, policy_actions)]
+        if floor is not None:
+            q_policy = [th.maximum(q, floor) for q in q_policy]
+        return th.stack([(qp - qd.float()).mean() for qp, qd in zip(q_policy, q_data, strict=True)]).sum()
 
     def target_actions(self, next_observations: th.Tensor) -> th.Tensor:
         """The critic target's next actions, ``clip(pi_target(s') + clip(N(0, noise), -c, c), -1, 1)``."""
@@ -669,8 +668,13 @@ class KOIDDPG(DDPG):
         critic_loss = th.stack([F.mse_loss(q.float(), target_q_values) for q in current_q_values]).sum()
         critic_losses.append(critic_loss.item())
         if self.conservative_weight > 0:
+            floor = None
+            if self.conservative_form == "cal-ql":
+                floor = th.as_tensor(self.replay_buffer.returns_to_go_at(rows, env_indices), device=self.device)
+                if demo_data is not None:  # demo rows: no return of the data's own, so no floor
+                    floor = th.cat([floor, th.full((demo_data.observations.shape[0], 1), -th.inf, device=self.device)])
             critic_loss = critic_loss + self.conservative_weight * self.conservative_penalty(
-                replay_data.observations, current_q_values)
+                replay_data.observations, current_q_values, floor)
         self.critic.optimizer.zero_grad()
         critic_loss.backward()
         self.critic.optimizer.step()

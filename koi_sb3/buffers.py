@@ -38,7 +38,22 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from koi_sb3.episode_rewards import REWARD_INFO_KEY, EpisodeRewards
 
-__all__ = ["EpisodeRewardReplayBuffer", "FinishedEpisode"]
+__all__ = ["EpisodeRewardReplayBuffer", "FinishedEpisode", "discounted_returns"]
+
+
+def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """``(T,)`` discounted returns to the end of an episode: ``G_t = r_t + gamma G_{t+1}``, ``G_T = 0``.
+
+    Example:
+        >>> discounted_returns(np.array([-1.0, -1.0, -1.0]), 0.5).tolist()
+        [-1.75, -1.5, -1.0]
+    """
+    returns = np.zeros(len(rewards), dtype=np.float64)
+    running = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        running = float(rewards[t]) + gamma * running
+        returns[t] = running
+    return returns
 
 
 @dataclass(frozen=True)
@@ -107,6 +122,8 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         self.info_key = info_key
         self.success_bonus = success_bonus
         self.ready = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        # Each transition's discounted return to its episode's end (Cal-QL's reference value).
+        self.returns_to_go = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
         self._open_rows: list[list[int]] = [[] for _ in range(self.n_envs)]
         self._finished: list[FinishedEpisode] = []
         self._recent: deque[FinishedEpisode] = deque(maxlen=20)  # rewarded episodes, for diagnostics
@@ -124,6 +141,8 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             self._recent = deque(maxlen=20)
         if "reward_scale" not in state:
             self.reward_scale = None
+        if "returns_to_go" not in state:
+            self.returns_to_go = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
 
     @property
     def num_ready(self) -> int:
@@ -217,6 +236,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         if self.success_bonus and episode.is_success:
             rewards = rewards + np.float32(self.success_bonus)
         self.rewards[episode.rows, episode.env_index] = rewards
+        self.returns_to_go[episode.rows, episode.env_index] = discounted_returns(rewards, self.gamma)
         self.ready[episode.rows, episode.env_index] = True
         self._recent.append(episode)
 
@@ -284,6 +304,10 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         rejected = ~flat_ready[chosen]
         chosen[rejected] = candidates[np.random.randint(0, candidates.size, size=int(rejected.sum()))]  # noqa: NPY002
         return np.divmod(chosen, self.n_envs)
+
+    def returns_to_go_at(self, rows: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
+        """``(B, 1)`` discounted returns from these slots to their episodes' ends (unnormalised rewards)."""
+        return self.returns_to_go[rows, env_indices][:, None]
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         """Sample ``batch_size`` ready transitions (with replacement) with n-step returns."""

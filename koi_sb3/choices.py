@@ -33,6 +33,7 @@ Features = Literal["relative", "standardized", "raw"]
 ObservationMode = Literal["state", "pixels", "pixels+state"]
 PixelRewardFeatures = Literal["target-encoder", "random-encoder", "raw"]
 NetShape = Literal["sb3", "public-code"]
+ConservativeForm = Literal["cql", "cal-ql"]
 
 BC_WEIGHT_MODES: tuple[BCWeightMode, ...] = get_args(BCWeightMode)
 BC_LOSS_FORMS: tuple[BCLossForm, ...] = get_args(BCLossForm)
@@ -43,6 +44,7 @@ SEMANTIC_SOURCES: tuple[SemanticSourceName, ...] = get_args(SemanticSourceName)
 FEATURES: tuple[Features, ...] = get_args(Features)
 OBSERVATION_MODES: tuple[ObservationMode, ...] = get_args(ObservationMode)
 NETWORKS: tuple[NetShape, ...] = get_args(NetShape)
+CONSERVATIVE_FORMS: tuple[ConservativeForm, ...] = get_args(ConservativeForm)
 PIXEL_REWARD_FEATURES: tuple[PixelRewardFeatures, ...] = get_args(PixelRewardFeatures)
 
 

@@ -19,6 +19,7 @@ from typing import Any
 from koi_sb3.choices import (
     BC_LOSS_FORMS,
     BC_WEIGHT_MODES,
+    CONSERVATIVE_FORMS,
     FEATURES,
     MARGINAL_PRESETS,
     MOTION_SOURCES,
@@ -29,6 +30,7 @@ from koi_sb3.choices import (
     SEMANTIC_SOURCES,
     BCLossForm,
     BCWeightMode,
+    ConservativeForm,
     Features,
     MarginalPreset,
     MotionSource,
@@ -212,6 +214,9 @@ class TrainConfig:
     conservative_weight: float = 0.0
     """CQL-style term w * (Q(s, pi(s)) - Q(s, a)) in the critic loss: Q down at the actor's own actions, up at the
     actions taken (not in the public code; docs/benchmarks.md)."""
+    conservative_form: ConservativeForm = "cql"
+    """cql | cal-ql (the term's Q(s, pi(s)) floored at the data's Monte-Carlo return from s, so the values stay on
+    the returns' scale)."""
     bc_loss_form: BCLossForm = "gaussian-nll"
     """BC term: gaussian-nll (public code) or norm (the paper's ||a_d - pi(s_d)||)."""
     precision: Precision = "fp32"
@@ -238,6 +243,7 @@ class TrainConfig:
         check_choice("features", self.features, FEATURES)
         check_choice("protocol", self.protocol, tuple(PROTOCOLS))
         check_choice("net", self.net, NETWORKS)
+        check_choice("conservative_form", self.conservative_form, CONSERVATIVE_FORMS)
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("pixel_reward_features", self.pixel_reward_features, PIXEL_REWARD_FEATURES)
         if self.augmentation_pad < 0:

@@ -7,7 +7,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from koi_sb3 import KOIDDPG, KOIRewardWrapper
-from koi_sb3.buffers import EpisodeRewardReplayBuffer
+from koi_sb3.buffers import EpisodeRewardReplayBuffer, discounted_returns
 
 SMALL = {"learning_starts": 50, "batch_size": 32, "buffer_size": 2000, "seed": 0}
 
@@ -568,3 +568,27 @@ def test_conservative_penalty_is_q_at_the_actor_minus_q_at_the_data_and_pushes_t
     model.learn(150)  # and the update path runs with it
     with pytest.raises(ValueError, match="conservative_weight"):
         KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), conservative_weight=-1.0, **SMALL)
+
+
+def test_cal_ql_floors_q_at_the_actor_by_the_data_returns_kept_in_the_buffer(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], conservative_weight=1.0,
+                    conservative_form="cal-ql", **SMALL)
+    model.learn(200)  # the update path with the floor from the buffer's returns
+    buffer = model.replay_buffer
+    episode = buffer.recent_episodes(1)[0]
+    rewards = buffer.rewards[episode.rows, episode.env_index]
+    np.testing.assert_allclose(buffer.returns_to_go_at(np.asarray(episode.rows), np.full(len(episode.rows), 0))[:, 0],
+                               discounted_returns(rewards, model.gamma), rtol=1e-5)
+    observations = th.randn((16, 4), generator=th.Generator().manual_seed(0))
+    q_data = model.critic(observations, th.zeros((16, 1)))
+    with th.no_grad():
+        q_actor = model.critic(observations, model.actor(observations))
+    high = th.full((16, 1), 1e3)  # above every Q: the actor's side of the term is the floor, a constant
+    penalty = model.conservative_penalty(observations, q_data, high)
+    expected = sum((high - qd).mean() for qd in q_data)
+    assert penalty.item() == pytest.approx(expected.item(), rel=1e-6)
+    low = th.full((16, 1), -1e3)  # below every Q: the plain CQL term
+    plain = sum((qa - qd).mean() for qa, qd in zip(q_actor, q_data, strict=True))
+    assert model.conservative_penalty(observations, q_data, low).item() == pytest.approx(plain.item(), abs=1e-6)
+    with pytest.raises(ValueError, match="conservative_form"):
+        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), conservative_form="calql", **SMALL)
