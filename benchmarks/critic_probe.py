@@ -5,7 +5,8 @@ run's evaluation env: the BC policy (``bc``), the actor (``actor``) and, for run
 proposals, the policy that acts and is evaluated (``proposals``: per state whichever of the
 two the critic rates higher). For each it reports the success rate, the run's own OT return
 (its demos, key states and reward scale), the critic's ``Q(s, a)`` of the actions taken (min
-over heads) and the discounted return those steps got to the episode's end. With rewards
+over heads), the discounted return those steps got to the episode's end and, for the proposals,
+how often the choice between the two policies changes from one step to the next. With rewards
 <= 0 the gap ``Q - MC`` above 0 is overestimation (a lower bound: the critic also counts
 what comes after the time limit). A critic that ranks the actor above BC while the actor's
 return is the lower one is the cause of a dip, not the reward.
@@ -55,7 +56,7 @@ def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
     policies = POLICIES if model.bc_proposals else POLICIES[:2]
     for policy in policies:
         env = make_task_env(config, evaluation=True)
-        success, ot_returns, q_means, mc_means, actor_share = [], [], [], [], []
+        success, ot_returns, q_means, mc_means, actor_share, switches = [], [], [], [], [], []
         for _ in range(episodes):
             observation, _ = env.reset()
             states, q_values, chose_actor, done = [], [], [], False
@@ -78,11 +79,12 @@ def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
             q_means.append(float(np.mean(q_values)))
             mc_means.append(float(discounted_returns(rewards, model.gamma).mean()))
             actor_share.append(float(np.mean(chose_actor)))
+            switches.append(float(np.mean(np.diff(np.asarray(chose_actor, dtype=int)) != 0)))
         env.close()
         record[policy] = {"success_rate": float(np.mean(success)), "ot_return": float(np.mean(ot_returns)),
                           "q": float(np.mean(q_means)), "mc_return": float(np.mean(mc_means)),
                           "overestimation": float(np.mean(q_means) - np.mean(mc_means)),
-                          "actor_share": float(np.mean(actor_share))}
+                          "actor_share": float(np.mean(actor_share)), "switch_rate": float(np.mean(switches))}
     reward.close()
     return record
 
@@ -105,14 +107,15 @@ def main() -> None:
     command = "python benchmarks/critic_probe.py " + " ".join(sys.argv[1:])
     out.write_text(json.dumps({"command": command, "machine": machine(), "date": time.strftime("%Y-%m-%d"),
                                "seconds": round(elapsed), "records": records}, indent=1) + "\n")
-    print("| run | policy | success | OT return | Q of actions taken | MC return | Q - MC | actor's share |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| run | policy | success | OT return | Q of actions taken | MC return | Q - MC | actor's share | switches |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for record in records:
         for policy in POLICIES:
             if policy in record:
                 r = record[policy]
                 print(f"| {record['run']} | {policy} | {r['success_rate']:.2f} | {r['ot_return']:.2f} | {r['q']:.2f} | "
-                      f"{r['mc_return']:.2f} | {r['overestimation']:+.2f} | {r['actor_share']:.2f} |")
+                      f"{r['mc_return']:.2f} | {r['overestimation']:+.2f} | {r['actor_share']:.2f} | "
+                      f"{r['switch_rate']:.2f} |")
     print(f"wrote {out} ({elapsed:.0f} s)")
 
 

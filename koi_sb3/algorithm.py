@@ -134,6 +134,9 @@ class KOIDDPG(DDPG):
             is replaced by ``max(Q_k(s, pi(s)), G(s))``, ``G(s)`` the discounted return the data got from
             ``s`` to its episode's end, so Q at the actor's actions is pushed down only as far as the
             returns the data has seen, and the critic's values stay on the returns' scale).
+        noiseless_episode_every: every k-th training episode is played without exploration noise, so
+            that the replay data holds what the deterministic (evaluated) policy does, including the
+            states it alone reaches (not in the public code; 0: every episode has noise).
         target_policy_noise, target_noise_clip: the critic target's next action is
             ``clip(pi_target(s') + clip(N(0, noise), -clip, clip), -1, 1)`` (target-policy
             smoothing; the public code's 0.1 and 0.3; SB3's DDPG turns it off with clip 0).
@@ -193,6 +196,7 @@ class KOIDDPG(DDPG):
         critic_warmup_steps: int = 0,
         conservative_weight: float = 0.0,
         conservative_form: ConservativeForm = "cql",
+        noiseless_episode_every: int = 0,
         target_policy_noise: float = 0.1,
         target_noise_clip: float = 0.3,
         diagnostics_every: int = 5000,
@@ -232,6 +236,8 @@ class KOIDDPG(DDPG):
         if exploration_std < 0:
             raise ValueError(f"`exploration_std` must be >= 0, got {exploration_std}")
         check_choice("conservative_form", conservative_form, CONSERVATIVE_FORMS)
+        if noiseless_episode_every < 0:
+            raise ValueError(f"`noiseless_episode_every` must be >= 0, got {noiseless_episode_every}")
         if conservative_weight < 0:
             raise ValueError(f"`conservative_weight` must be >= 0, got {conservative_weight}")
         if target_policy_noise < 0 or target_noise_clip < 0:
@@ -276,6 +282,7 @@ class KOIDDPG(DDPG):
         self.critic_warmup_steps = critic_warmup_steps
         self.conservative_weight = conservative_weight
         self.conservative_form = conservative_form
+        self.noiseless_episode_every = noiseless_episode_every
         # DDPG's __init__ sets both to 0 (no smoothing); TD3's train() reads them.
         self.target_policy_noise = target_policy_noise
         self.target_noise_clip = target_noise_clip
@@ -895,6 +902,8 @@ class KOIDDPG(DDPG):
 
     def _sample_action(self, learning_starts: int, action_noise: ActionNoise | None = None,
                        n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        if self.noiseless_episode_every and (self._episode_num + 1) % self.noiseless_episode_every == 0:
+            action_noise = None  # SB3 counts finished episodes (of all envs together) in _episode_num
         return super()._sample_action(learning_starts if self.random_warmup else 0, action_noise, n_envs)
 
     def _setup_learn(self, total_timesteps: int, callback: MaybeCallback = None, reset_num_timesteps: bool = True,

@@ -214,6 +214,9 @@ class TrainConfig:
     conservative_weight: float = 0.0
     """CQL-style term w * (Q(s, pi(s)) - Q(s, a)) in the critic loss: Q down at the actor's own actions, up at the
     actions taken (not in the public code; docs/benchmarks.md)."""
+    noiseless_episode_every: int = 0
+    """Every k-th training episode without exploration noise: the replay data then holds what the evaluated policy
+    does (not in the public code; 0 turns it off)."""
     conservative_form: ConservativeForm = "cql"
     """cql | cal-ql (the term's Q(s, pi(s)) floored at the data's Monte-Carlo return from s, so the values stay on
     the returns' scale)."""

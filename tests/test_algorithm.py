@@ -592,3 +592,21 @@ def test_cal_ql_floors_q_at_the_actor_by_the_data_returns_kept_in_the_buffer(car
     assert model.conservative_penalty(observations, q_data, low).item() == pytest.approx(plain.item(), abs=1e-6)
     with pytest.raises(ValueError, match="conservative_form"):
         KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), conservative_form="calql", **SMALL)
+
+
+def test_every_kth_training_episode_is_played_without_noise(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
+                    noiseless_episode_every=2, exploration_std=0.5, learning_starts=10_000, batch_size=32,
+                    buffer_size=2000, seed=0)
+    model.learn(80)  # four 20-step episodes, no update: the actor is fixed
+    buffer = model.replay_buffer
+    episodes = buffer.recent_episodes(4)
+    assert len(episodes) == 4
+    for number, episode in enumerate(episodes, start=1):
+        rows = np.asarray(episode.rows)
+        with th.no_grad():
+            deterministic = model.actor(th.as_tensor(buffer.observations[rows, 0], dtype=th.float32)).numpy()
+        taken = buffer.actions[rows, 0]
+        assert np.allclose(taken, deterministic, atol=1e-5) == (number % 2 == 0), number
+    with pytest.raises(ValueError, match="noiseless_episode_every"):
+        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), noiseless_episode_every=-1, **SMALL)
