@@ -31,8 +31,8 @@ def main() -> None:
         env = LiberoEnv(task)
         steps, held = [], 0
         for init in range(len(env.init_states)):
-            demo = expert_episode(env, init, max_steps=200, success_margin=200)  # on to the cap after success
-            success = None if demo is None else demo.infos["is_success"]
+            result = expert_episode(env, init, max_steps=200, success_margin=200)  # on to the cap after success
+            success = None if result is None else result[0].infos["is_success"]
             steps.append(None if success is None else int(np.argmax(success)) + 1)
             held += int(success is not None and success[-1] == 1.0)
         env.close()

@@ -42,6 +42,26 @@ def test_evaluation_env_cycles_through_all_init_states(bowl_env):
     assert sorted(seen) == list(range(50))
 
 
+def test_a_saved_state_renders_the_frame_it_had(bowl_env):
+    env = LiberoEnv("put_the_bowl_on_the_plate", camera_size=32, seed=0)
+    env.reset(options={"init_state": 3})
+    for _ in range(5):
+        env.step(np.array([0.5, 0, -0.5, 0, 0, 0, -1], np.float32))
+    moving_frame, moving_state = env.render(), env.sim_state()
+    for _ in range(20):
+        env.step(np.zeros(7, np.float32))  # the arm comes to rest
+    frame, state = env.render(), env.sim_state()
+    for _ in range(10):
+        env.step(np.array([-0.5, 0.5, 0.5, 0, 0, 0, 1], np.float32))
+    assert not np.array_equal(env.render(), frame)  # the arm moved
+    np.testing.assert_array_equal(env.render_state(state), frame)
+    # In motion the live frame is sampled inside the control step, a little before its last state.
+    assert (env.render_state(moving_state) == moving_frame).mean() > 0.9
+    env.close()
+    with pytest.raises(ValueError, match="camera_size"):
+        bowl_env.render_state(state)  # made without a camera
+
+
 def test_suite_preset_and_pixels_plus_state():
     config = config_for_protocol("libero", suite="libero", task=PAPER_TASKS[0], obs="pixels+state")
     assert (config.max_episode_steps, config.action_repeat, config.frame_stack, config.image_size) == (200, 1, 1, 128)

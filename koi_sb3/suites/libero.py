@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -200,6 +201,24 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
             return None
         return np.ascontiguousarray(self._last["agentview_image"][::-1])  # MuJoCo renders it upside down
 
+    def sim_state(self) -> np.ndarray:
+        """The flattened MuJoCo state now (time, qpos, qvel): what :meth:`render_state` draws again."""
+        return np.array(self.env.env.sim.get_state().flatten())
+
+    def render_state(self, state: np.ndarray) -> np.ndarray:
+        """The upright ``agentview`` frame ``(H, W, 3)`` of a :meth:`sim_state` of this task (needs ``camera_size``).
+
+        The same as the frame rendered live at that step when the scene is at rest; while the arm moves
+        it is the step's last state, where robosuite samples the live camera a little earlier inside the
+        control step (on 32x32 frames about 5% of pixels differ).
+        """
+        if self.camera_size is None:
+            raise ValueError("render_state needs an env made with camera_size")
+        self._last = self.env.regenerate_obs_from_state(state)
+        frame = self.render()
+        assert frame is not None
+        return frame
+
     def close(self) -> None:
         self.env.close()
 
@@ -256,27 +275,35 @@ def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], 
                          max_steps: int = 200, success_margin: int = 5, max_failures: int = 5) -> list[Demonstration]:
     """Record ``episodes`` successful scripted-expert demos (demo k from init state k) into ``out`` (.npz).
 
-    Frames are the upright ``agentview`` camera at ``image_size`` (None records none); the
-    episode is cut ``success_margin`` steps after the first success. Infos keep ``is_success``,
-    ``grasped`` and ``above_target`` per step. The file is written once, at the end.
+    Frames are the upright ``agentview`` camera at ``image_size`` (None records none), rendered
+    afterwards from the saved MuJoCo states of the successful episodes only (the expert acts in an
+    env without a camera); the episode is cut ``success_margin`` steps after the first success.
+    Infos keep ``is_success``, ``grasped`` and ``above_target`` per step. The file is written once,
+    at the end.
     """
     if task not in TASK_SPECS:
         raise ValueError(f"LIBERO task {task!r} has no scripted expert; the experts are for {', '.join(TASK_SPECS)}")
     if not 1 <= episodes <= 50:
         raise ValueError(f"`episodes` must be between 1 and 50 (one per init state), got {episodes}")
-    env = LiberoEnv(task, camera_size=image_size)
+    env = LiberoEnv(task)  # the expert acts without a camera (about 10x faster a step) ...
+    camera = None if image_size is None else LiberoEnv(task, camera_size=image_size)
     demos: list[Demonstration] = []
     failures = 0
     try:
         for init in range(50):
-            demo = expert_episode(env, init, max_steps, success_margin)
-            failures = 0 if demo is not None else failures + 1
-            if demo is not None:
+            result = expert_episode(env, init, max_steps, success_margin)
+            failures = 0 if result is not None else failures + 1
+            if result is not None:
+                demo, states = result
+                if camera is not None:  # ... and only the successful episodes' saved states are rendered
+                    demo = replace(demo, frames=np.stack([camera.render_state(state) for state in states]))
                 demos.append(demo)
             if len(demos) == episodes or failures == max_failures:
                 break
     finally:
         env.close()
+        if camera is not None:
+            camera.close()
     if len(demos) < episodes:
         raise RuntimeError(f"the scripted expert of {task} succeeded {len(demos)} times before failing {failures} "
                            f"times in a row within {max_steps} steps; {episodes} demos were asked for")
@@ -284,12 +311,14 @@ def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], 
     return demos
 
 
-def expert_episode(env: LiberoEnv, init: int, max_steps: int, success_margin: int) -> Demonstration | None:
-    """One scripted-expert episode from init state ``init``, cut ``success_margin`` steps after success; None if
-    it never succeeds within ``max_steps``."""
+def expert_episode(env: LiberoEnv, init: int, max_steps: int,
+                   success_margin: int) -> tuple[Demonstration, np.ndarray] | None:
+    """One scripted-expert episode from init state ``init``, cut ``success_margin`` steps after success, and the
+    MuJoCo state at each of its observations ``(N + 1, S)`` (for :meth:`LiberoEnv.render_state`); None if it
+    never succeeds within ``max_steps``."""
     observation, _ = env.reset(options={"init_state": init})
     expert = PickPlaceExpert(TASK_SPECS[env.task], env.simulation_env)
-    observations, actions, frames = [observation], [], [env.render()]
+    observations, actions, frames, states = [observation], [], [env.render()], [env.sim_state()]
     infos: dict[str, list[float]] = {"is_success": [], "grasped": [], "above_target": []}
     first_success: int | None = None
     for t in range(max_steps):
@@ -298,6 +327,7 @@ def expert_episode(env: LiberoEnv, init: int, max_steps: int, success_margin: in
         observations.append(observation)
         actions.append(action)
         frames.append(env.render())
+        states.append(env.sim_state())
         for key in infos:
             infos[key].append(float(info.get(key, 0.0)))
         if first_success is None and info["is_success"]:
@@ -306,9 +336,10 @@ def expert_episode(env: LiberoEnv, init: int, max_steps: int, success_margin: in
             break
     if first_success is None:
         return None
-    return Demonstration(np.asarray(observations, dtype=np.float64), np.asarray(actions, dtype=np.float64),
+    demo = Demonstration(np.asarray(observations, dtype=np.float64), np.asarray(actions, dtype=np.float64),
                          frames=None if frames[0] is None else np.asarray(frames, dtype=np.uint8),
                          infos={key: np.asarray(values) for key, values in infos.items()})
+    return demo, np.asarray(states)
 
 
 def _main(argv: list[str]) -> int:
