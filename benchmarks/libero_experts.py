@@ -46,9 +46,9 @@ def main() -> None:
     print("| task | success (init states) | steps to success: median / max | goal holds at step 200 |")
     print("|---|---|---|---|")
     for row in results:
-        success = f"{row['successes']}/{row['init_states']}"
-        held = f"{row['held_at_cap']}/{row['init_states']}"
-        print(f"| {row['task']} | {success} | {row['steps_median']} / {row['steps_max']} | {held} |")
+        successes = f"{row['successes']}/{row['init_states']}"
+        holds = f"{row['held_at_cap']}/{row['init_states']}"
+        print(f"| {row['task']} | {successes} | {row['steps_median']} / {row['steps_max']} | {holds} |")
 
 
 if __name__ == "__main__":
