@@ -34,7 +34,8 @@ import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from cost import machine  # noqa: E402 (benchmarks/ is the script's folder)
 
-from koi_sb3.algorithm import KOIDDPG, discounted_returns  # noqa: E402
+from koi_sb3.algorithm import KOIDDPG  # noqa: E402
+from koi_sb3.buffers import discounted_returns  # noqa: E402
 from koi_sb3.demos import load_demos  # noqa: E402
 from koi_sb3.keystates import load_key_states  # noqa: E402
 from koi_sb3.pipeline import build_training_env, make_task_env  # noqa: E402

@@ -740,8 +740,7 @@ class KOIDDPG(DDPG):
         observations, actions, returns = [], [], []
         for episode in recent:
             columns = np.full(len(episode.rows), episode.env_index)
-            rewards = self.replay_buffer.rewards[episode.rows, columns].astype(np.float64)
-            returns.append(discounted_returns(rewards, self.gamma))
+            returns.append(self.replay_buffer.returns_to_go_at(np.asarray(episode.rows), columns)[:, 0])
             observations.append((episode.rows, columns))
             actions.append(self.replay_buffer.actions[episode.rows, columns])
         rows = np.concatenate([r for r, _ in observations])

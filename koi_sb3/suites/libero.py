@@ -147,7 +147,7 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
         self._order: list[int] = []
         self._last: dict[str, np.ndarray] = {}
         self.init_index = 0
-        self.flag_spec = TASK_SPECS.get(task)
+        self.expert_spec = TASK_SPECS.get(task)
         self._start_height = 0.0
         self._np_random, _ = gym.utils.seeding.np_random(seed)
         self.observation_space = spaces.Box(-np.inf, np.inf, (self._state_size(),), dtype=np.float32)
@@ -174,8 +174,8 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
             self.init_index = int(self.np_random.integers(len(self.init_states)))
         self.env.reset()
         observation = self.env.set_init_state(self.init_states[self.init_index])
-        if self.flag_spec is not None:
-            self._start_height = float(observation[f"{self.flag_spec.obj}_pos"][2])
+        if self.expert_spec is not None:
+            self._start_height = float(observation[f"{self.expert_spec.obj}_pos"][2])
         return self._state(observation), {"init_state": self.init_index}
 
     @property
@@ -192,8 +192,8 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
         observation, reward, _, info = self.env.step(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
         success = bool(self.env.check_success())
         info = {**info, "is_success": success}
-        if self.flag_spec is not None:
-            info.update(subgoal_flags(self.env.env, self.flag_spec, observation, self._start_height))
+        if self.expert_spec is not None:
+            info.update(subgoal_flags(self.env.env, self.expert_spec, observation, self._start_height))
         return self._state(observation), float(reward), False, False, info
 
     def render(self) -> np.ndarray | None:
@@ -314,11 +314,11 @@ def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], 
 def expert_episode(env: LiberoEnv, init: int, max_steps: int,
                    success_margin: int) -> tuple[Demonstration, np.ndarray] | None:
     """One scripted-expert episode from init state ``init``, cut ``success_margin`` steps after success, and the
-    MuJoCo state at each of its observations ``(N + 1, S)`` (for :meth:`LiberoEnv.render_state`); None if it
-    never succeeds within ``max_steps``."""
+    MuJoCo state at each of its observations ``(N + 1, S)`` (frames come from them: :meth:`LiberoEnv.render_state`);
+    None if it never succeeds within ``max_steps``. The demo has no frames."""
     observation, _ = env.reset(options={"init_state": init})
     expert = PickPlaceExpert(TASK_SPECS[env.task], env.simulation_env)
-    observations, actions, frames, states = [observation], [], [env.render()], [env.sim_state()]
+    observations, actions, states = [observation], [], [env.sim_state()]
     infos: dict[str, list[float]] = {"is_success": [], "grasped": [], "above_target": []}
     first_success: int | None = None
     for t in range(max_steps):
@@ -326,7 +326,6 @@ def expert_episode(env: LiberoEnv, init: int, max_steps: int,
         observation, _, _, _, info = env.step(action)
         observations.append(observation)
         actions.append(action)
-        frames.append(env.render())
         states.append(env.sim_state())
         for key in infos:
             infos[key].append(float(info.get(key, 0.0)))
@@ -337,7 +336,6 @@ def expert_episode(env: LiberoEnv, init: int, max_steps: int,
     if first_success is None:
         return None
     demo = Demonstration(np.asarray(observations, dtype=np.float64), np.asarray(actions, dtype=np.float64),
-                         frames=None if frames[0] is None else np.asarray(frames, dtype=np.uint8),
                          infos={key: np.asarray(values) for key, values in infos.items()})
     return demo, np.asarray(states)
 
