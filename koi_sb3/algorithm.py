@@ -137,6 +137,16 @@ class KOIDDPG(DDPG):
         noiseless_episode_every: every k-th training episode is played without exploration noise, so
             that the replay data holds what the deterministic (evaluated) policy does, including the
             states it alone reaches (not in the public code; 0: every episode has noise).
+        return_gate: gate the actor on the returns its own episodes got (not in the public code; needs
+            ``bc_proposals`` and ``noiseless_episode_every``; 0 turns it off). The noiseless episodes
+            before ``learning_starts`` are the BC policy's (the actor is still BC's copy); their mean OT
+            return is BC's reference. From ``learning_starts`` on, every noiseless episode plays the
+            proposals policy (the candidate), and the gate is open while the mean OT return of its last
+            ``return_gate`` such episodes is at least BC's reference. While it is closed, the noisy
+            training episodes and ``predict`` (evaluation) act with the BC policy: the critic decides
+            between the two actions only once the actor's choices have earned BC's return on the
+            reward the learner optimises, so a critic that overrates the actor cannot take the
+            evaluated policy below BC for longer than the window.
         target_policy_noise, target_noise_clip: the critic target's next action is
             ``clip(pi_target(s') + clip(N(0, noise), -clip, clip), -1, 1)`` (target-policy
             smoothing; the public code's 0.1 and 0.3; SB3's DDPG turns it off with clip 0).
@@ -197,6 +207,7 @@ class KOIDDPG(DDPG):
         conservative_weight: float = 0.0,
         conservative_form: ConservativeForm = "cql",
         noiseless_episode_every: int = 0,
+        return_gate: int = 0,
         target_policy_noise: float = 0.1,
         target_noise_clip: float = 0.3,
         diagnostics_every: int = 5000,
@@ -238,6 +249,15 @@ class KOIDDPG(DDPG):
         check_choice("conservative_form", conservative_form, CONSERVATIVE_FORMS)
         if noiseless_episode_every < 0:
             raise ValueError(f"`noiseless_episode_every` must be >= 0, got {noiseless_episode_every}")
+        if return_gate < 0:
+            raise ValueError(f"`return_gate` must be >= 0, got {return_gate}")
+        if return_gate and not (bc_proposals and noiseless_episode_every):
+            raise ValueError(f"`return_gate={return_gate}` compares the noiseless episodes of the proposals policy "
+                             "with BC's: it needs `bc_proposals=True` and `noiseless_episode_every` > 0, got "
+                             f"{bc_proposals} and {noiseless_episode_every}")
+        if return_gate and random_warmup:
+            raise ValueError("`return_gate` takes BC's reference from the episodes before `learning_starts`; with "
+                             "`random_warmup=True` those act at random: set `random_warmup=False`")
         if conservative_weight < 0:
             raise ValueError(f"`conservative_weight` must be >= 0, got {conservative_weight}")
         if target_policy_noise < 0 or target_noise_clip < 0:
@@ -283,6 +303,10 @@ class KOIDDPG(DDPG):
         self.conservative_weight = conservative_weight
         self.conservative_form = conservative_form
         self.noiseless_episode_every = noiseless_episode_every
+        self.return_gate = return_gate
+        self.gate_bc_returns: list[float] = []
+        self.gate_candidate_returns: deque[float] = deque(maxlen=max(return_gate, 1))
+        self._probing = False
         # DDPG's __init__ sets both to 0 (no smoothing); TD3's train() reads them.
         self.target_policy_noise = target_policy_noise
         self.target_noise_clip = target_noise_clip
@@ -322,6 +346,8 @@ class KOIDDPG(DDPG):
         self.resolved_precision = resolve_precision(self.precision, self.device)
         if not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"KOIDDPG needs a Box action space, got {self.action_space}")
+        if getattr(self, "return_gate", 0) and self.n_envs != 1:
+            raise ValueError(f"`return_gate` counts one env's episodes; got {self.n_envs} envs: use one")
         if self.action_noise is None and self.exploration_std > 0:
             dim = int(np.prod(self.action_space.shape))
             self.action_noise = NormalActionNoise(np.zeros(dim), self.exploration_std * np.ones(dim))
@@ -591,7 +617,8 @@ class KOIDDPG(DDPG):
 
     def select_actions(self, observations: th.Tensor) -> th.Tensor:
         """The actions ``predict`` takes, ``(B, act_dim)`` in [-1, 1]: ``pi(s)``, or with ``bc_proposals`` whichever
-        of ``pi(s)`` and ``pi_bc(s)`` has the larger Q (min over heads), per state.
+        of ``pi(s)`` and ``pi_bc(s)`` has the larger Q (min over heads), per state; ``pi_bc(s)`` while the
+        ``return_gate`` is closed (except in its probe episodes).
 
         Example:
             >>> model.select_actions(th.zeros((5, 39))).shape  # doctest: +SKIP
@@ -601,6 +628,8 @@ class KOIDDPG(DDPG):
         if not self.bc_proposals:
             return actions
         bc_actions = self.bc_actor(observations)
+        if self.return_gate and not (self._probing or self.actor_gate_open):
+            return bc_actions
         use_bc = self._q(observations, bc_actions) > self._q(observations, actions)
         return th.where(use_bc, bc_actions, actions)
 
@@ -901,9 +930,44 @@ class KOIDDPG(DDPG):
 
     def _sample_action(self, learning_starts: int, action_noise: ActionNoise | None = None,
                        n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        if self.noiseless_episode_every and (self._episode_num + 1) % self.noiseless_episode_every == 0:
-            action_noise = None  # SB3 counts finished episodes (of all envs together) in _episode_num
-        return super()._sample_action(learning_starts if self.random_warmup else 0, action_noise, n_envs)
+        noiseless = self._noiseless_episode()
+        if noiseless:
+            action_noise = None
+        self._probing = noiseless and self.return_gate > 0
+        try:
+            return super()._sample_action(learning_starts if self.random_warmup else 0, action_noise, n_envs)
+        finally:
+            self._probing = False
+
+    def _noiseless_episode(self) -> bool:
+        """Whether the episode being played (or just ended) is one of the ``noiseless_episode_every``."""
+        # SB3 counts finished episodes (of all envs together) in _episode_num, after the step's bookkeeping.
+        return bool(self.noiseless_episode_every) and (self._episode_num + 1) % self.noiseless_episode_every == 0
+
+    @property
+    def actor_gate_open(self) -> bool:
+        """Whether the ``return_gate`` lets the actor's proposals act: the mean OT return of the last
+        ``return_gate`` probe episodes is at least BC's reference (always True without the gate)."""
+        if not self.return_gate:
+            return True
+        if len(self.gate_candidate_returns) < self.return_gate:
+            return False
+        return float(np.mean(self.gate_candidate_returns)) >= float(np.mean(self.gate_bc_returns))
+
+    def _record_episode_return(self, ot_return: float) -> None:
+        """The OT return of the episode that has just ended: BC's reference or a probe of the candidate."""
+        self.ot_episode_rewards.append(ot_return)
+        if not (self.return_gate and self._noiseless_episode()):
+            return
+        if self.num_timesteps <= self.learning_starts:
+            self.gate_bc_returns.append(ot_return)
+        elif not self.gate_bc_returns:
+            raise RuntimeError("`return_gate` found no noiseless episode before "
+                               f"learning_starts={self.learning_starts} to take BC's reference return from: raise "
+                               "`learning_starts` or lower "
+                               f"`noiseless_episode_every` (now {self.noiseless_episode_every})")
+        else:
+            self.gate_candidate_returns.append(ot_return)
 
     def _setup_learn(self, total_timesteps: int, callback: MaybeCallback = None, reset_num_timesteps: bool = True,
                      tb_log_name: str = "run", progress_bar: bool = False) -> tuple[int, Any]:
@@ -933,7 +997,7 @@ class KOIDDPG(DDPG):
             if replay_buffer.reward_scale is None:
                 replay_buffer.reward_scale = payload["scale"]
             replay_buffer.write_episode_rewards(episode, payload["rewards"])
-            self.ot_episode_rewards.append(float(np.sum(payload["rewards"])))
+            self._record_episode_return(float(np.sum(payload["rewards"])))
             self.chosen_demos.append(int(payload.get("demo_index", 0)))
 
     def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
@@ -942,13 +1006,19 @@ class KOIDDPG(DDPG):
         for index, info in enumerate(infos):
             if key and (dones is None or dones[index]) and key in info:
                 payload: EpisodeRewards = info[key]
-                self.ot_episode_rewards.append(float(np.sum(payload["rewards"])))
+                self._record_episode_return(float(np.sum(payload["rewards"])))
                 self.chosen_demos.append(int(payload.get("demo_index", 0)))
 
     def dump_logs(self) -> None:
         if self.ot_episode_rewards:
             self.logger.record("rollout/ot_reward_mean", float(np.mean(self.ot_episode_rewards)))
             self.logger.record("rollout/chosen_demo_mode", int(np.bincount(list(self.chosen_demos)).argmax()))
+        if self.return_gate:
+            self.logger.record("gate/open", float(self.actor_gate_open))
+            if self.gate_bc_returns:
+                self.logger.record("gate/bc_return", float(np.mean(self.gate_bc_returns)))
+            if self.gate_candidate_returns:
+                self.logger.record("gate/candidate_return", float(np.mean(self.gate_candidate_returns)))
         super().dump_logs()
 
     def learn(self: SelfKOIDDPG, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 4,

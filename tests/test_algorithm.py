@@ -1,3 +1,5 @@
+from collections import deque
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -610,3 +612,50 @@ def test_every_kth_training_episode_is_played_without_noise(cartpole_demo):
         assert np.allclose(taken, deterministic, atol=1e-5) == (number % 2 == 0), number
     with pytest.raises(ValueError, match="noiseless_episode_every"):
         KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), noiseless_episode_every=-1, **SMALL)
+
+
+def test_return_gate_acts_with_bc_until_the_probes_reach_bc_return(cartpole_demo, tmp_path):
+    shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
+                    bc_proposals=True, noiseless_episode_every=2, return_gate=2, learning_starts=40, batch_size=16,
+                    buffer_size=2000, seed=0, **shapes)
+    model.learn(200)
+    # Every 2nd episode is noiseless: those ending by step 40 are BC's, the later ones the candidate's probes.
+    returns, ends = list(model.ot_episode_rewards), []
+    for episode in model.replay_buffer.recent_episodes(len(returns)):
+        ends.append((ends[-1] if ends else 0) + len(episode.rows))
+    assert len(ends) == len(returns) >= 6
+    noiseless = [(end, ret) for number, (end, ret) in enumerate(zip(ends, returns, strict=True), start=1)
+                 if number % 2 == 0]
+    assert model.gate_bc_returns == [ret for end, ret in noiseless if end <= 40] != []
+    assert list(model.gate_candidate_returns) == [ret for end, ret in noiseless if end > 40][-2:]
+    linear_opposite_policies(model)  # pi(s) = tanh(s0), pi_bc(s) = tanh(-s0), Q(s, a) = a
+    observations = th.zeros((3, 4))
+    observations[:, 0] = th.tensor([-1.0, 2.0, 0.5])
+    proposals = th.tanh(observations[:, :1].abs())
+    with th.no_grad():
+        model.gate_bc_returns, model.gate_candidate_returns = [-1.0], deque([-3.0, -2.0], maxlen=2)
+        assert not model.actor_gate_open  # mean -2.5 < -1: BC acts and is evaluated
+        assert th.allclose(model.select_actions(observations), th.tanh(-observations[:, :1]))
+        model._probing = True  # a probe episode plays the proposals all the same
+        assert th.allclose(model.select_actions(observations), proposals)
+        model._probing = False
+        model.gate_candidate_returns.append(0.0)  # mean of the last two: -1 >= -1
+        assert model.actor_gate_open
+        assert th.allclose(model.select_actions(observations), proposals)
+    model.save(tmp_path / "gated.zip")
+    loaded = KOIDDPG.load(tmp_path / "gated.zip")
+    assert loaded.actor_gate_open and list(loaded.gate_candidate_returns) == [-2.0, 0.0]
+
+    env = wrapped_cartpole(cartpole_demo, max_steps=20)
+    with pytest.raises(ValueError, match="bc_proposals"):
+        KOIDDPG("MlpPolicy", env, return_gate=2, noiseless_episode_every=2, **SMALL)
+    with pytest.raises(ValueError, match="noiseless_episode_every"):
+        KOIDDPG("MlpPolicy", env, return_gate=2, bc_proposals=True, **SMALL)
+    with pytest.raises(ValueError, match="random_warmup"):
+        KOIDDPG("MlpPolicy", env, return_gate=2, bc_proposals=True, noiseless_episode_every=2, random_warmup=True,
+                **SMALL)
+    early = KOIDDPG("MlpPolicy", env, bc_proposals=True, noiseless_episode_every=2, return_gate=2,
+                    learning_starts=10, batch_size=8, seed=0)
+    with pytest.raises(RuntimeError, match="no noiseless episode before learning_starts=10"):
+        early.learn(60)
