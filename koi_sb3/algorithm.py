@@ -142,7 +142,8 @@ class KOIDDPG(DDPG):
             before ``learning_starts`` are the BC policy's (the actor is still BC's copy); their mean OT
             return is BC's reference. From ``learning_starts`` on, every noiseless episode plays the
             proposals policy (the candidate), and the gate is open while the mean OT return of its last
-            ``return_gate`` such episodes is at least BC's reference. While it is closed, the noisy
+            ``return_gate`` such episodes exceeds BC's reference by ``return_gate_z`` standard errors of
+            the difference of the two means (0: by nothing). While it is closed, the noisy
             training episodes and ``predict`` (evaluation) act with the BC policy: the critic decides
             between the two actions only once the actor's choices have earned BC's return on the
             reward the learner optimises, so a critic that overrates the actor cannot take the
@@ -208,6 +209,7 @@ class KOIDDPG(DDPG):
         conservative_form: ConservativeForm = "cql",
         noiseless_episode_every: int = 0,
         return_gate: int = 0,
+        return_gate_z: float = 1.0,
         target_policy_noise: float = 0.1,
         target_noise_clip: float = 0.3,
         diagnostics_every: int = 5000,
@@ -255,6 +257,8 @@ class KOIDDPG(DDPG):
             raise ValueError(f"`return_gate={return_gate}` compares the noiseless episodes of the proposals policy "
                              "with BC's: it needs `bc_proposals=True` and `noiseless_episode_every` > 0, got "
                              f"{bc_proposals} and {noiseless_episode_every}")
+        if return_gate_z < 0:
+            raise ValueError(f"`return_gate_z` must be >= 0, got {return_gate_z}")
         if return_gate and random_warmup:
             raise ValueError("`return_gate` takes BC's reference from the episodes before `learning_starts`; with "
                              "`random_warmup=True` those act at random: set `random_warmup=False`")
@@ -304,6 +308,7 @@ class KOIDDPG(DDPG):
         self.conservative_form = conservative_form
         self.noiseless_episode_every = noiseless_episode_every
         self.return_gate = return_gate
+        self.return_gate_z = return_gate_z
         self.gate_bc_returns: list[float] = []
         self.gate_candidate_returns: deque[float] = deque(maxlen=max(return_gate, 1))
         self._probing = False
@@ -946,13 +951,16 @@ class KOIDDPG(DDPG):
 
     @property
     def actor_gate_open(self) -> bool:
-        """Whether the ``return_gate`` lets the actor's proposals act: the mean OT return of the last
-        ``return_gate`` probe episodes is at least BC's reference (always True without the gate)."""
+        """Whether the ``return_gate`` lets the actor's proposals act (always True without the gate): the mean
+        OT return of the last ``return_gate`` probe episodes exceeds BC's reference by ``return_gate_z`` times
+        the standard error of the difference, ``sqrt(var_c / n_c + var_bc / n_bc)`` (sample variances)."""
         if not self.return_gate:
             return True
         if len(self.gate_candidate_returns) < self.return_gate:
             return False
-        return float(np.mean(self.gate_candidate_returns)) >= float(np.mean(self.gate_bc_returns))
+        candidate, reference = np.asarray(self.gate_candidate_returns), np.asarray(self.gate_bc_returns)
+        error = np.sqrt(sum(x.var(ddof=1) / len(x) for x in (candidate, reference) if len(x) > 1))
+        return bool(candidate.mean() - reference.mean() >= self.return_gate_z * error)
 
     def _record_episode_return(self, ot_return: float) -> None:
         """The OT return of the episode that has just ended: BC's reference or a probe of the candidate."""

@@ -218,9 +218,11 @@ class TrainConfig:
     """Every k-th training episode without exploration noise: the replay data then holds what the evaluated policy
     does (not in the public code; 0 turns it off)."""
     return_gate: int = 0
-    """Window of noiseless episodes of the proposals policy whose mean OT return must reach BC's (the noiseless
-    episodes before learning_starts) before the actor's proposals act and are evaluated; BC acts until then
-    (needs bc_proposals and noiseless_episode_every; not in the public code; 0 turns it off)."""
+    """Window of noiseless episodes of the proposals policy whose mean OT return must beat BC's (the noiseless
+    episodes before learning_starts), beyond noise, before the actor's proposals act and are evaluated; BC acts
+    until then (needs bc_proposals and noiseless_episode_every; not in the public code; 0 turns it off)."""
+    return_gate_z: float = 1.0
+    """How many standard errors of the difference of the two mean returns the probes must beat BC's by."""
     conservative_form: ConservativeForm = "cql"
     """cql | cal-ql (the term's Q(s, pi(s)) floored at the data's Monte-Carlo return from s, so the values stay on
     the returns' scale)."""

@@ -640,18 +640,26 @@ def test_return_gate_acts_with_bc_until_the_probes_reach_bc_return(cartpole_demo
         model._probing = True  # a probe episode plays the proposals all the same
         assert th.allclose(model.select_actions(observations), proposals)
         model._probing = False
-        model.gate_candidate_returns.append(0.0)  # mean of the last two: -1 >= -1
+        model.gate_candidate_returns.append(0.0)  # the last two, -2 and 0: mean -1, standard error 1
+        assert not model.actor_gate_open  # level with BC's -1, not one standard error above it
+        model.return_gate_z = 0.0
+        assert model.actor_gate_open  # at least BC's mean is enough with z = 0
+        model.return_gate_z = 1.0
+        model.gate_candidate_returns.extend([-0.5, 0.5])  # mean 0, standard error 0.5: 1 >= 0.5
         assert model.actor_gate_open
         assert th.allclose(model.select_actions(observations), proposals)
     model.save(tmp_path / "gated.zip")
     loaded = KOIDDPG.load(tmp_path / "gated.zip")
-    assert loaded.actor_gate_open and list(loaded.gate_candidate_returns) == [-2.0, 0.0]
+    assert loaded.actor_gate_open and list(loaded.gate_candidate_returns) == [-0.5, 0.5]
 
     env = wrapped_cartpole(cartpole_demo, max_steps=20)
     with pytest.raises(ValueError, match="bc_proposals"):
         KOIDDPG("MlpPolicy", env, return_gate=2, noiseless_episode_every=2, **SMALL)
     with pytest.raises(ValueError, match="noiseless_episode_every"):
         KOIDDPG("MlpPolicy", env, return_gate=2, bc_proposals=True, **SMALL)
+    with pytest.raises(ValueError, match="return_gate_z"):
+        KOIDDPG("MlpPolicy", env, return_gate=2, bc_proposals=True, noiseless_episode_every=2, return_gate_z=-1.0,
+                **SMALL)
     with pytest.raises(ValueError, match="random_warmup"):
         KOIDDPG("MlpPolicy", env, return_gate=2, bc_proposals=True, noiseless_episode_every=2, random_warmup=True,
                 **SMALL)
