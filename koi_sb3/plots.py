@@ -44,9 +44,10 @@ __all__ = ["DIAGNOSTIC_PANELS", "learning_curve_data", "plot_diagnostics", "plot
 # Panels of plot_diagnostics: title -> the diag/ and train/ records drawn in it.
 DIAGNOSTIC_PANELS: dict[str, tuple[str, ...]] = {
     "critic against returns": ("diag/q_data", "diag/mc_return", "diag/q_policy", "diag/q_bc"),
-    "BC weight and preference": ("train/lambda", "diag/frac_policy_preferred"),
+    "BC weight and preference": ("train/lambda", "diag/frac_policy_preferred", "gate/open"),
     "actor against BC": ("diag/demo_mse", "diag/policy_shift"),
     "success of training episodes": ("rollout/success_rate",),
+    "return gate (OT returns)": ("gate/candidate_return", "gate/bc_return"),
 }
 
 
@@ -154,12 +155,14 @@ def read_diagnostics(run_dir: str | os.PathLike[str]) -> dict[str, tuple[np.ndar
 
 
 def plot_diagnostics(run_dir: str | os.PathLike[str], out_png: str | os.PathLike[str]) -> dict[str, Any]:
-    """The diagnostics of docs/training.md against env steps, one panel per question; returns what it drew."""
+    """The diagnostics of docs/training.md against env steps, one panel per question the run's logs can answer
+    (the return gate's only for runs with ``return_gate``); returns what it drew."""
     data = read_diagnostics(run_dir)
     if not data:
         raise ValueError(f"no diagnostics logged in {run_dir}/logs (KOIDDPG logs them every diagnostics_every steps)")
-    figure, axes = plt.subplots(1, len(DIAGNOSTIC_PANELS), figsize=(4.6 * len(DIAGNOSTIC_PANELS), 3.4))
-    for axis, (title, keys) in zip(axes, DIAGNOSTIC_PANELS.items(), strict=True):
+    panels = {title: keys for title, keys in DIAGNOSTIC_PANELS.items() if any(key in data for key in keys)}
+    figure, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.4), squeeze=False)
+    for axis, (title, keys) in zip(axes[0], panels.items(), strict=True):
         for key in keys:
             if key in data:
                 axis.plot(*data[key], label=key.split("/")[1], marker=".")
