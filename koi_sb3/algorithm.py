@@ -146,8 +146,9 @@ class KOIDDPG(DDPG):
             the difference of the two means (0: by nothing). While it is closed, the noisy
             training episodes and ``predict`` (evaluation) act with the BC policy: the critic decides
             between the two actions only once the actor's choices have earned BC's return on the
-            reward the learner optimises, so a critic that overrates the actor cannot take the
-            evaluated policy below BC for longer than the window.
+            reward the learner optimises, so a critic that overrates the actor takes the evaluated
+            policy below BC only as long as a window's mean return misjudges the actor (on
+            drawer-close five probes often did: docs/benchmarks.md, "A gate on measured returns").
         target_policy_noise, target_noise_clip: the critic target's next action is
             ``clip(pi_target(s') + clip(N(0, noise), -clip, clip), -1, 1)`` (target-policy
             smoothing; the public code's 0.1 and 0.3; SB3's DDPG turns it off with clip 0).
