@@ -32,6 +32,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import FuncFormatter
 
 from koi_sb3._files import atomic_path
 from koi_sb3.demos import Demonstration
@@ -40,6 +41,9 @@ from koi_sb3.rewards import OTResult, ot_rewards
 
 __all__ = ["DIAGNOSTIC_PANELS", "learning_curve_data", "plot_diagnostics", "plot_key_states", "plot_learning_curves",
            "plot_reward_comparison", "read_diagnostics", "read_run"]
+
+# Env-step ticks as 12.5k rather than 12500: the full numbers run into each other.
+STEPS_FORMATTER = FuncFormatter(lambda steps, _: f"{steps / 1000:g}k" if steps else "0")
 
 # Panels of plot_diagnostics: title -> the diag/ and train/ records drawn in it.
 DIAGNOSTIC_PANELS: dict[str, tuple[str, ...]] = {
@@ -123,6 +127,7 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]], out_png: st
                 axis.axhline(mean[0], color=line.get_color(), linestyle=":", alpha=0.8,
                              label=f"{method} at step 0 (BC): {mean[0]:.2f}")
         axis.set(title=task, xlabel="env steps", ylabel="success rate", ylim=(-0.05, 1.05))
+        axis.xaxis.set_major_formatter(STEPS_FORMATTER)
         axis.grid(alpha=0.3)
         axis.legend(fontsize=8)
     _save(figure, out_png)
@@ -167,6 +172,7 @@ def plot_diagnostics(run_dir: str | os.PathLike[str], out_png: str | os.PathLike
             if key in data:
                 axis.plot(*data[key], label=key.split("/")[1], marker=".")
         axis.set(title=title, xlabel="env steps")
+        axis.xaxis.set_major_formatter(STEPS_FORMATTER)
         axis.grid(alpha=0.3)
         axis.legend(fontsize=8)
     _save(figure, out_png)
