@@ -167,6 +167,17 @@ class KOIDDPG(DDPG):
             not in the public code). The BC policy stays available where the critic does not
             (yet) rate the actor above it, so an actor that drifts from BC on states the
             critic cannot rank does not take the episode with it.
+        proposal_margin: how far ``Q(s, pi(s))`` must exceed ``Q(s, pi_bc(s))`` before the actor's
+            proposal is taken, when acting, evaluating and in the bootstrap target (``bc_proposals``
+            only; not in IBRL or the public code). A number is a fixed margin (0: IBRL's rule);
+            ``"calibrated"`` measures it: after each finished episode, over the executed steps of the
+            last ``proposal_margin_episodes`` episodes, the critic's excess of ``Q(s, a)`` over the
+            return those steps got (``G_t`` plus the discounted value of the episode's last state) on
+            the steps where the actor's proposal acted, minus the same on the steps where BC's did,
+            floored at 0: how much more the critic has been shown to overrate the actor's choices
+            than BC's (:meth:`calibrate_proposal_margin`).
+        proposal_margin_episodes: the window of that measurement, in episodes (at most 20, the
+            replay buffer's record of recent episodes).
         precision: ``"fp32"``, ``"bf16"`` (autocast of the actor's and critic's forward passes in
             updates and BC pretraining; weights, optimiser state, targets, losses and the Q-filter
             comparison stay fp32) or ``"auto"`` (bf16 only where the device has native bf16: see
@@ -217,6 +228,8 @@ class KOIDDPG(DDPG):
         demo_batch_fraction: float = 0.0,
         bc_on_replay: bool = False,
         bc_proposals: bool = False,
+        proposal_margin: float | str = 0.0,
+        proposal_margin_episodes: int = 20,
         precision: Precision = "fp32",
         success_bonus: float = 0.0,
         reward_info_key: str | None = REWARD_INFO_KEY,
@@ -265,6 +278,15 @@ class KOIDDPG(DDPG):
                              "`random_warmup=True` those act at random: set `random_warmup=False`")
         if conservative_weight < 0:
             raise ValueError(f"`conservative_weight` must be >= 0, got {conservative_weight}")
+        calibrated = proposal_margin == "calibrated"
+        if not calibrated and (isinstance(proposal_margin, str | bool) or not proposal_margin >= 0):
+            raise ValueError(f"`proposal_margin` takes a number >= 0 or 'calibrated', got {proposal_margin!r}")
+        if (calibrated or proposal_margin) and not bc_proposals:
+            raise ValueError(f"`proposal_margin={proposal_margin!r}` is a margin between the actor's and BC's "
+                             "proposals: it needs `bc_proposals=True`")
+        if not 1 <= proposal_margin_episodes <= 20:
+            raise ValueError(f"`proposal_margin_episodes` must be in [1, 20] (the buffer keeps the last 20 "
+                             f"episodes), got {proposal_margin_episodes}")
         if target_policy_noise < 0 or target_noise_clip < 0:
             raise ValueError(f"`target_policy_noise` and `target_noise_clip` must be >= 0, got "
                              f"{target_policy_noise} and {target_noise_clip}")
@@ -321,6 +343,13 @@ class KOIDDPG(DDPG):
         self.demo_batch_fraction = demo_batch_fraction
         self.bc_on_replay = bc_on_replay
         self.bc_proposals = bc_proposals
+        self.proposal_margin = proposal_margin
+        self.proposal_margin_episodes = proposal_margin_episodes
+        # The margin in use (a measured one starts at IBRL's 0) and what the last calibration saw.
+        self.margin = 0.0 if calibrated else float(proposal_margin)
+        self.margin_record: dict[str, float] = {}
+        self._last_choice: np.ndarray | None = None  # (n_envs,) True where BC's proposal acted, while acting
+        self._acting = False
         self.precision = precision
         self.learned_reward = learned_reward
         self.augmentation_pad = augmentation_pad
@@ -366,6 +395,8 @@ class KOIDDPG(DDPG):
         self.demo_observations = th.zeros((0, obs_dim), device=self.device)
         self.demo_states = th.zeros((0, obs_dim), device=self.device)  # every state, the last ones too
         self.demo_actions = th.zeros((0, act_dim), device=self.device)
+        # Per replay slot: 1 where BC's proposal acted, 0 the actor's, -1 neither (bc_proposals only).
+        self.bc_chosen = np.full((self.buffer_size, self.n_envs), -1, dtype=np.int8)
         self.ot_episode_rewards: deque[float] = deque(maxlen=100)
         self.chosen_demos: deque[int] = deque(maxlen=100)
         pending = getattr(self, "_pending_demos", [])
@@ -612,19 +643,21 @@ class KOIDDPG(DDPG):
         """The bootstrap value ``V(s')``, ``(B, 1)``: the target critic's min over heads at the target's action.
 
         With ``bc_proposals``, the larger of that and the same at the BC policy's action ``pi_bc(s')``
-        (IBRL's target: the policy that acts is the better of the two, so the value is theirs).
+        (IBRL's target: the policy that acts is the better of the two, so the value is theirs); with a
+        ``proposal_margin`` the policy's value only where it beats BC's by the margin, as when acting.
         """
         q_policy = th.cat(self.critic_target(next_observations, self.target_actions(next_observations)), dim=1)
         values = q_policy.min(dim=1, keepdim=True).values
         if self.bc_proposals:
             q_bc = th.cat(self.critic_target(next_observations, self.bc_actor(next_observations)), dim=1)
-            values = th.maximum(values, q_bc.min(dim=1, keepdim=True).values)
+            q_bc = q_bc.min(dim=1, keepdim=True).values
+            values = th.where(q_bc + self.margin > values, q_bc, values)  # the value of the action that acts
         return values.float()
 
     def select_actions(self, observations: th.Tensor) -> th.Tensor:
         """The actions ``predict`` takes, ``(B, act_dim)`` in [-1, 1]: ``pi(s)``, or with ``bc_proposals`` whichever
-        of ``pi(s)`` and ``pi_bc(s)`` has the larger Q (min over heads), per state; ``pi_bc(s)`` while the
-        ``return_gate`` is closed (except in its probe episodes).
+        of ``pi(s)`` and ``pi_bc(s)`` has the larger Q (min over heads, ``pi``'s less ``proposal_margin``), per
+        state; ``pi_bc(s)`` while the ``return_gate`` is closed (except in its probe episodes).
 
         Example:
             >>> model.select_actions(th.zeros((5, 39))).shape  # doctest: +SKIP
@@ -635,8 +668,11 @@ class KOIDDPG(DDPG):
             return actions
         bc_actions = self.bc_actor(observations)
         if self.return_gate and not (self._probing or self.actor_gate_open):
-            return bc_actions
-        use_bc = self._q(observations, bc_actions) > self._q(observations, actions)
+            use_bc = th.ones((len(actions), 1), dtype=th.bool, device=actions.device)
+        else:
+            use_bc = self._q(observations, bc_actions) + self.margin > self._q(observations, actions)
+        if self._acting:
+            self._last_choice = use_bc[:, 0].cpu().numpy()
         return th.where(use_bc, bc_actions, actions)
 
     def predict(self, observation: np.ndarray | dict[str, np.ndarray], state: tuple[np.ndarray, ...] | None = None,
@@ -801,6 +837,50 @@ class KOIDDPG(DDPG):
                      policy_shift=float(th.linalg.vector_norm(policy_actions - bc_actions, dim=1).mean()))
         return stats
 
+    def calibrate_proposal_margin(self, min_steps: int = 50) -> float:
+        """Measure the margin of ``proposal_margin="calibrated"`` on the last ``proposal_margin_episodes`` episodes.
+
+        For each executed step ``t`` of those episodes, the critic's gap ``Q(s_t, a_t) - R_t``, with ``R_t``
+        the discounted return to the episode's end plus ``gamma^(T - t)`` times the value (at the action
+        that would act) of the state a time-limited episode stopped in, since the critic bootstraps there.
+        The margin is the mean gap on the steps where the actor's proposal acted less the mean gap on
+        those where BC's did, floored at 0; it stays as it was while either has fewer than ``min_steps``
+        steps in the window. ``margin_record`` (logged as ``proposals/*``) keeps ``margin``, ``gap_actor``,
+        ``gap_bc`` and ``actor_share``, the share of those steps where the actor's proposal acted.
+
+        Example:
+            >>> model.calibrate_proposal_margin() >= 0  # doctest: +SKIP
+            True
+        """
+        buffer = self.replay_buffer
+        assert isinstance(buffer, EpisodeRewardReplayBuffer)
+        gaps: dict[int, list[np.ndarray]] = {0: [], 1: []}
+        with th.no_grad():
+            for episode in buffer.recent_episodes(self.proposal_margin_episodes):
+                rows = np.asarray(episode.rows)
+                columns = np.full(len(rows), episode.env_index)
+                chosen = self.bc_chosen[rows, columns]
+                if not (chosen >= 0).any():
+                    continue
+                observations = self._observations_tensor(buffer.observations_at(rows, columns))
+                taken = th.as_tensor(buffer.actions[rows, columns], dtype=th.float32, device=self.device)
+                q = self._q(observations, taken)[:, 0].cpu().numpy()
+                returns = buffer.returns_to_go_at(rows, columns)[:, 0].astype(np.float64)
+                end, column = rows[-1], episode.env_index
+                if not buffer.dones[end, column] or buffer.timeouts[end, column]:
+                    last = self._observations_tensor(buffer.next_observations_at(rows[-1:], columns[-1:]))
+                    end_value = float(self._q(last, self.select_actions(last))[0, 0])
+                    returns += self.gamma ** (len(rows) - np.arange(len(rows))) * end_value
+                for kind in gaps:
+                    gaps[kind].append((q - returns)[chosen == kind])
+        actor, bc = (np.concatenate(gaps[kind]) if gaps[kind] else np.zeros(0) for kind in (0, 1))
+        record = {"actor_share": len(actor) / max(len(actor) + len(bc), 1)}
+        if len(actor) >= min_steps and len(bc) >= min_steps:
+            record.update(gap_actor=float(actor.mean()), gap_bc=float(bc.mean()))
+            self.margin = max(0.0, record["gap_actor"] - record["gap_bc"])
+        self.margin_record = {**record, "margin": self.margin}
+        return self.margin
+
     def run_reward_scale(self) -> float | None:
         """The run's OT reward scale (fixed by its first episode), or None before that episode has ended."""
         return self._reward_scale()
@@ -940,10 +1020,11 @@ class KOIDDPG(DDPG):
         if noiseless:
             action_noise = None
         self._probing = noiseless and self.return_gate > 0
+        self._acting, self._last_choice = True, None
         try:
             return super()._sample_action(learning_starts if self.random_warmup else 0, action_noise, n_envs)
         finally:
-            self._probing = False
+            self._probing = self._acting = False
 
     def _noiseless_episode(self) -> bool:
         """Whether the episode being played (or just ended) is one of the ``noiseless_episode_every``."""
@@ -988,11 +1069,17 @@ class KOIDDPG(DDPG):
 
     def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray,
                           dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        row = replay_buffer.pos
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        if self.bc_proposals:
+            # -1: the action came from elsewhere (random warm-up); else 1 where BC's proposal acted.
+            self.bc_chosen[row] = -1 if self._last_choice is None else self._last_choice
         if self.learned_reward is not None:
             self._reward_finished_episodes(replay_buffer)
         if dones.any():
             self._share_reward_scale()  # the first finished episode has just fixed the run's scale
+            if self.proposal_margin == "calibrated" and self.num_timesteps > self.learning_starts:
+                self.calibrate_proposal_margin()
 
     def _reward_finished_episodes(self, replay_buffer: EpisodeRewardReplayBuffer) -> None:
         """Write the learned OT rewards of the episodes that have just ended (``learned_reward``)."""
@@ -1022,6 +1109,8 @@ class KOIDDPG(DDPG):
         if self.ot_episode_rewards:
             self.logger.record("rollout/ot_reward_mean", float(np.mean(self.ot_episode_rewards)))
             self.logger.record("rollout/chosen_demo_mode", int(np.bincount(list(self.chosen_demos)).argmax()))
+        for key, value in self.margin_record.items():
+            self.logger.record(f"proposals/{key}", value)
         if self.return_gate:
             self.logger.record("gate/open", float(self.actor_gate_open))
             if self.gate_bc_returns:

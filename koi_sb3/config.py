@@ -14,7 +14,7 @@ import json
 import types
 import typing
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+from typing import Any, Literal
 
 from koi_sb3.choices import (
     BC_LOSS_FORMS,
@@ -207,6 +207,12 @@ class TrainConfig:
     bc_proposals: bool = True
     """Act, evaluate and bootstrap with whichever of pi(s) and the frozen BC policy's action the critic rates
     higher (IBRL; not in the public code: docs/benchmarks.md has the measured reason)."""
+    proposal_margin: float | Literal["calibrated"] = 0.0
+    """How far Q(s, pi(s)) must exceed Q(s, pi_bc(s)) before the actor's proposal acts (bc_proposals): a number,
+    or calibrated (the critic's measured excess overestimation of the actor's executed choices over BC's, on the
+    last proposal_margin_episodes episodes; not in IBRL or the public code)."""
+    proposal_margin_episodes: int = 20
+    """Episodes in the calibrated margin's window (1-20)."""
     gradient_steps: int = 1
     """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0

@@ -52,6 +52,8 @@ DIAGNOSTIC_PANELS: dict[str, tuple[str, ...]] = {
     "actor against BC": ("diag/demo_mse", "diag/policy_shift"),
     "success of training episodes": ("rollout/success_rate",),
     "return gate (OT returns)": ("gate/candidate_return", "gate/bc_return"),
+    "calibrated proposal margin": ("proposals/gap_actor", "proposals/gap_bc", "proposals/margin",
+                                   "proposals/actor_share"),
 }
 
 
@@ -161,7 +163,7 @@ def read_diagnostics(run_dir: str | os.PathLike[str]) -> dict[str, tuple[np.ndar
 
 def plot_diagnostics(run_dir: str | os.PathLike[str], out_png: str | os.PathLike[str]) -> dict[str, Any]:
     """The diagnostics of docs/training.md against env steps, one panel per question the run's logs can answer
-    (the return gate's only for runs with ``return_gate``); returns what it drew."""
+    (the return gate's and the calibrated margin's only for runs that have them); returns what it drew."""
     data = read_diagnostics(run_dir)
     if not data:
         raise ValueError(f"no diagnostics logged in {run_dir}/logs (KOIDDPG logs them every diagnostics_every steps)")

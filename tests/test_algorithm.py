@@ -667,3 +667,68 @@ def test_return_gate_acts_with_bc_until_the_probes_reach_bc_return(cartpole_demo
                     learning_starts=10, batch_size=8, seed=0)
     with pytest.raises(RuntimeError, match="no noiseless episode before learning_starts=10"):
         early.learn(60)
+
+
+def test_proposal_margin_holds_bc_until_the_actor_beats_it_by_the_margin(cartpole_demo):
+    shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True,
+                    proposal_margin=1.0, **shapes, **SMALL)
+    linear_opposite_policies(model)  # Q(s, pi(s)) - Q(s, pi_bc(s)) = 2 tanh(s0)
+    observations = th.zeros((4, 4))
+    s0 = th.tensor([-1.0, 2.0, 0.5, 0.6])  # 2 tanh(s0): -1.52, 1.93, 0.92, 1.07
+    observations[:, 0] = s0
+    actor_wins = th.tensor([False, True, False, True])[:, None]
+    with th.no_grad():
+        expected = th.where(actor_wins, th.tanh(s0)[:, None], th.tanh(-s0)[:, None])
+        assert th.allclose(model.select_actions(observations), expected)
+        assert th.allclose(model.next_values(observations), expected)  # the target bootstraps with the same rule
+        model.margin = 0.0  # IBRL's rule: the larger Q
+        assert th.allclose(model.next_values(observations), th.tanh(s0.abs())[:, None])
+
+
+def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_steps(cartpole_demo):
+    shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
+                    bc_proposals=True, proposal_margin="calibrated", proposal_margin_episodes=5,
+                    learning_starts=10_000, batch_size=16, buffer_size=2000, seed=0, **shapes)
+    model.learn(100)  # five episodes, no update: the critic and both policies are fixed
+    buffer = model.replay_buffer
+    episodes = buffer.recent_episodes(5)
+    rows = np.concatenate([e.rows for e in episodes])
+    columns = np.zeros(len(rows), dtype=np.int64)
+    observations = th.as_tensor(buffer.observations[rows, 0], dtype=th.float32)
+    with th.no_grad():  # each step recorded which proposal acted: the one with the larger Q
+        q_bc = model._q(observations, model.bc_actor(observations))
+        use_bc = q_bc > model._q(observations, model.actor(observations))
+    np.testing.assert_array_equal(model.bc_chosen[rows, 0], use_bc[:, 0].numpy().astype(np.int8))
+    assert model.margin == 0.0 and model.margin_record == {}  # not calibrated before learning_starts
+
+    taken = buffer.actions[rows, 0, 0]
+    actor = taken > np.median(taken)
+    model.bc_chosen[rows, 0] = (~actor).astype(np.int8)  # the actor "acted" on the larger half of the actions
+    returns = buffer.returns_to_go_at(rows, columns)[:, 0]
+    with th.no_grad():
+        for critic in (model.critic, model.critic_target):
+            critic.q_networks[0][0].weight.zero_()
+            critic.q_networks[0][0].bias.zero_()
+    # Q = 0 everywhere (the end values too): the gaps are minus the returns the steps got.
+    expected = max(0.0, float(returns[~actor].mean() - returns[actor].mean()))
+    assert min(actor.sum(), (~actor).sum()) >= 30
+    assert model.calibrate_proposal_margin(min_steps=30) == pytest.approx(expected, abs=1e-5)
+    assert model.margin_record["actor_share"] == pytest.approx(float(actor.mean()))
+    with th.no_grad():  # Q(s, a) = 50 a: the actor's steps (the larger actions) rated above BC's
+        model.critic.q_networks[0][0].weight[0, 4] = 50.0
+    overrated = model.calibrate_proposal_margin(min_steps=30)
+    assert overrated > expected + 1.0
+    assert model.margin_record["gap_actor"] > model.margin_record["gap_bc"]
+    model.bc_chosen[rows, 0] = 1  # no actor step in the window: the margin stays as it was
+    assert model.calibrate_proposal_margin(min_steps=30) == overrated and model.margin_record["actor_share"] == 0.0
+
+    env = wrapped_cartpole(cartpole_demo)
+    for bad, match in (({"proposal_margin": -1.0}, "number >= 0 or 'calibrated'"),
+                       ({"proposal_margin": "bogus"}, "number >= 0 or 'calibrated'"),
+                       ({"proposal_margin_episodes": 21}, r"proposal_margin_episodes` must be in \[1, 20\]")):
+        with pytest.raises(ValueError, match=match):
+            KOIDDPG("MlpPolicy", env, bc_proposals=True, **bad, **SMALL)
+    with pytest.raises(ValueError, match="needs `bc_proposals=True`"):
+        KOIDDPG("MlpPolicy", env, proposal_margin="calibrated", **SMALL)
