@@ -178,6 +178,10 @@ class KOIDDPG(DDPG):
             than BC's (:meth:`calibrate_proposal_margin`).
         proposal_margin_episodes: the window of that measurement, in episodes (at most 20, the
             replay buffer's record of recent episodes).
+        margin_probe_every: with ``"calibrated"``, every k-th training episode acts with IBRL's rule
+            (no margin), so that the actor's choices keep being measured while the margin would
+            shut them out (0: never; without such episodes a margin that has shut the actor out
+            keeps its last value for the rest of the run, measured on drawer-close).
         precision: ``"fp32"``, ``"bf16"`` (autocast of the actor's and critic's forward passes in
             updates and BC pretraining; weights, optimiser state, targets, losses and the Q-filter
             comparison stay fp32) or ``"auto"`` (bf16 only where the device has native bf16: see
@@ -230,6 +234,7 @@ class KOIDDPG(DDPG):
         bc_proposals: bool = False,
         proposal_margin: float | str = 0.0,
         proposal_margin_episodes: int = 20,
+        margin_probe_every: int = 4,
         precision: Precision = "fp32",
         success_bonus: float = 0.0,
         reward_info_key: str | None = REWARD_INFO_KEY,
@@ -284,6 +289,8 @@ class KOIDDPG(DDPG):
         if (calibrated or proposal_margin) and not bc_proposals:
             raise ValueError(f"`proposal_margin={proposal_margin!r}` is a margin between the actor's and BC's "
                              "proposals: it needs `bc_proposals=True`")
+        if margin_probe_every < 0:
+            raise ValueError(f"`margin_probe_every` must be >= 0, got {margin_probe_every}")
         if not 1 <= proposal_margin_episodes <= 20:
             raise ValueError(f"`proposal_margin_episodes` must be in [1, 20] (the buffer keeps the last 20 "
                              f"episodes), got {proposal_margin_episodes}")
@@ -345,6 +352,7 @@ class KOIDDPG(DDPG):
         self.bc_proposals = bc_proposals
         self.proposal_margin = proposal_margin
         self.proposal_margin_episodes = proposal_margin_episodes
+        self.margin_probe_every = margin_probe_every
         # The margin in use (a measured one starts at IBRL's 0) and what the last calibration saw.
         self.margin = 0.0 if calibrated else float(proposal_margin)
         self.margin_record: dict[str, float] = {}
@@ -670,7 +678,8 @@ class KOIDDPG(DDPG):
         if self.return_gate and not (self._probing or self.actor_gate_open):
             use_bc = th.ones((len(actions), 1), dtype=th.bool, device=actions.device)
         else:
-            use_bc = self._q(observations, bc_actions) + self.margin > self._q(observations, actions)
+            margin = 0.0 if self._acting and self._margin_probe_episode() else self.margin
+            use_bc = self._q(observations, bc_actions) + margin > self._q(observations, actions)
         if self._acting:
             self._last_choice = use_bc[:, 0].cpu().numpy()
         return th.where(use_bc, bc_actions, actions)
@@ -1025,6 +1034,11 @@ class KOIDDPG(DDPG):
             return super()._sample_action(learning_starts if self.random_warmup else 0, action_noise, n_envs)
         finally:
             self._probing = self._acting = False
+
+    def _margin_probe_episode(self) -> bool:
+        """Whether the episode being played is one of the ``margin_probe_every`` (calibrated margin only)."""
+        return (self.proposal_margin == "calibrated" and bool(self.margin_probe_every)
+                and (self._episode_num + 1) % self.margin_probe_every == 0)
 
     def _noiseless_episode(self) -> bool:
         """Whether the episode being played (or just ended) is one of the ``noiseless_episode_every``."""

@@ -213,6 +213,9 @@ class TrainConfig:
     last proposal_margin_episodes episodes; not in IBRL or the public code)."""
     proposal_margin_episodes: int = 20
     """Episodes in the calibrated margin's window (1-20)."""
+    margin_probe_every: int = 4
+    """With the calibrated margin, every k-th training episode acts with IBRL's rule (no margin), so the actor's
+    choices keep being measured (0: never)."""
     gradient_steps: int = 1
     """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0

@@ -724,10 +724,22 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
     model.bc_chosen[rows, 0] = 1  # no actor step in the window: the margin stays as it was
     assert model.calibrate_proposal_margin(min_steps=30) == overrated and model.margin_record["actor_share"] == 0.0
 
+    linear_opposite_policies(model)  # Q(s, pi(s)) - Q(s, pi_bc(s)) = 2 tanh(s0): 0.92 at s0 = 0.5
+    states = th.zeros((1, 4))
+    states[0, 0] = 0.5
+    model.margin, model._acting = 1.0, True
+    with th.no_grad():
+        for episode_num, expected_action in ((0, -0.5), (3, 0.5)):  # every 4th episode is a probe: no margin
+            model._episode_num = episode_num
+            assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[expected_action]])))
+        model._acting = False  # evaluation and targets keep the margin in every episode
+        assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[-0.5]])))
+
     env = wrapped_cartpole(cartpole_demo)
     for bad, match in (({"proposal_margin": -1.0}, "number >= 0 or 'calibrated'"),
                        ({"proposal_margin": "bogus"}, "number >= 0 or 'calibrated'"),
-                       ({"proposal_margin_episodes": 21}, r"proposal_margin_episodes` must be in \[1, 20\]")):
+                       ({"proposal_margin_episodes": 21}, r"proposal_margin_episodes` must be in \[1, 20\]"),
+                       ({"margin_probe_every": -1}, "margin_probe_every` must be >= 0")):
         with pytest.raises(ValueError, match=match):
             KOIDDPG("MlpPolicy", env, bc_proposals=True, **bad, **SMALL)
     with pytest.raises(ValueError, match="needs `bc_proposals=True`"):
