@@ -37,10 +37,13 @@ Example:
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import itertools
 import json
 import os
+import signal
+import sys
 import time
 import tomllib
 import traceback
@@ -270,13 +273,35 @@ def _failed_outside(run_dir: str, error: BaseException) -> RunOutcome:
     return RunOutcome(run_dir, "failed", f"{type(error).__name__}: {error}")
 
 
-def _run_on_pool(todo: list[tuple[dict[str, Any], str]], workers: int,
-                 finished: Callable[[RunOutcome], None]) -> None:
+def _stop_with_parent(parent_pid: int) -> None:
+    """Pool initializer: a worker is sent SIGTERM when the sweep's process dies (Linux), so that a stopped
+    sweep leaves no run going on in the background, appending to run directories a new sweep reuses."""
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+        os._exit(1)
+
+
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """``workers`` spawned processes, one thread each, that stop when this process does.
+
+    Example:
+        >>> with worker_pool(1) as pool:  # doctest: +SKIP
+        ...     pool.submit(sum, [1, 2]).result()
+        3
+    """
     if workers < 1:
         raise ValueError(f"`workers` must be >= 1, got {workers}")
     for variable, value in THREAD_VARIABLES.items():  # spawned children inherit them before numpy loads
         os.environ.setdefault(variable, value)
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+    return ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_stop_with_parent,
+                               initargs=(os.getpid(),))
+
+
+def _run_on_pool(todo: list[tuple[dict[str, Any], str]], workers: int,
+                 finished: Callable[[RunOutcome], None]) -> None:
+    with worker_pool(workers) as pool:
         futures = {pool.submit(execute_run, config, run_dir): run_dir for config, run_dir in todo}
         for future in as_completed(futures):
             try:

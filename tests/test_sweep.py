@@ -3,6 +3,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -164,3 +165,36 @@ def test_ray_backend_writes_the_same_layout(tmp_path, demo_file):
     assert result.exit_code == 0, result.output
     assert layout(tmp_path / "ray") == layout(tmp_path / "local") != {}
     assert json.loads((tmp_path / "ray" / "summary.json").read_text())["records"]
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie (an unreaped dead process)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "State:\tZ" not in status
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_pool_workers_stop_when_the_sweep_process_dies(tmp_path):
+    parent_script = tmp_path / "parent.py"
+    parent_script.write_text(textwrap.dedent("""
+        import os, time
+        from koi_sb3.sweep import worker_pool
+        if __name__ == "__main__":
+            with worker_pool(1) as pool:
+                print(pool.submit(os.getpid).result(), flush=True)
+                pool.submit(time.sleep, 120)  # a run that would go on for minutes
+                time.sleep(120)
+    """))
+    parent = subprocess.Popen([sys.executable, str(parent_script)], stdout=subprocess.PIPE, text=True)
+    assert parent.stdout is not None
+    worker = int(parent.stdout.readline())
+    assert _running(worker)
+    parent.kill()  # as `kill -9` of the sweep: no clean-up code of its own runs
+    parent.wait()
+    deadline = time.time() + 30
+    while _running(worker) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not _running(worker), "the pool's worker outlived the sweep process"
