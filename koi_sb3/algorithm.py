@@ -403,7 +403,8 @@ class KOIDDPG(DDPG):
         self.demo_observations = th.zeros((0, obs_dim), device=self.device)
         self.demo_states = th.zeros((0, obs_dim), device=self.device)  # every state, the last ones too
         self.demo_actions = th.zeros((0, act_dim), device=self.device)
-        # Per replay slot: 1 where BC's proposal acted, 0 the actor's, -1 neither (bc_proposals only).
+        # Per replay slot: 1 where BC's proposal acted, 0 the actor's, -1 unknown (the calibrated margin's; like
+        # the buffer's other per-slot records it is not saved with the model, and a resumed run refills it).
         self.bc_chosen = np.full((self.buffer_size, self.n_envs), -1, dtype=np.int8)
         self.ot_episode_rewards: deque[float] = deque(maxlen=100)
         self.chosen_demos: deque[int] = deque(maxlen=100)
@@ -433,7 +434,7 @@ class KOIDDPG(DDPG):
         # Demos and the BC actor travel as torch state (below), never inside the pickled data.
         return [*super()._excluded_save_params(), "bc_actor", "demo_observations", "demo_actions", "demo_states",
                 "learned_reward",
-                "_pending_demos", "ot_episode_rewards", "chosen_demos", "_demo_transitions",
+                "_pending_demos", "ot_episode_rewards", "chosen_demos", "_demo_transitions", "bc_chosen",
                 "_demo_transitions_scale", "_shared_scale"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -680,7 +681,7 @@ class KOIDDPG(DDPG):
         else:
             margin = 0.0 if self._acting and self._margin_probe_episode() else self.margin
             use_bc = self._q(observations, bc_actions) + margin > self._q(observations, actions)
-        if self._acting:
+        if self._acting and self.proposal_margin == "calibrated":
             self._last_choice = use_bc[:, 0].cpu().numpy()
         return th.where(use_bc, bc_actions, actions)
 
@@ -1035,15 +1036,18 @@ class KOIDDPG(DDPG):
         finally:
             self._probing = self._acting = False
 
+    def _every_kth_episode(self, k: int) -> bool:
+        """Whether the episode being played (or just ended) is a k-th one (never for k = 0)."""
+        # SB3 counts finished episodes (of all envs together) in _episode_num, after the step's bookkeeping.
+        return bool(k) and (self._episode_num + 1) % k == 0
+
     def _margin_probe_episode(self) -> bool:
         """Whether the episode being played is one of the ``margin_probe_every`` (calibrated margin only)."""
-        return (self.proposal_margin == "calibrated" and bool(self.margin_probe_every)
-                and (self._episode_num + 1) % self.margin_probe_every == 0)
+        return self.proposal_margin == "calibrated" and self._every_kth_episode(self.margin_probe_every)
 
     def _noiseless_episode(self) -> bool:
         """Whether the episode being played (or just ended) is one of the ``noiseless_episode_every``."""
-        # SB3 counts finished episodes (of all envs together) in _episode_num, after the step's bookkeeping.
-        return bool(self.noiseless_episode_every) and (self._episode_num + 1) % self.noiseless_episode_every == 0
+        return self._every_kth_episode(self.noiseless_episode_every)
 
     @property
     def actor_gate_open(self) -> bool:
@@ -1085,7 +1089,7 @@ class KOIDDPG(DDPG):
                           dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
         row = replay_buffer.pos
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-        if self.bc_proposals:
+        if self.proposal_margin == "calibrated":
             # -1: the action came from elsewhere (random warm-up); else 1 where BC's proposal acted.
             self.bc_chosen[row] = -1 if self._last_choice is None else self._last_choice
         if self.learned_reward is not None:

@@ -686,7 +686,7 @@ def test_proposal_margin_holds_bc_until_the_actor_beats_it_by_the_margin(cartpol
         assert th.allclose(model.next_values(observations), th.tanh(s0.abs())[:, None])
 
 
-def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_steps(cartpole_demo):
+def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_steps(cartpole_demo, tmp_path):
     shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
                     bc_proposals=True, proposal_margin="calibrated", proposal_margin_episodes=5,
@@ -734,6 +734,10 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
             assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[expected_action]])))
         model._acting = False  # evaluation and targets keep the margin in every episode
         assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[-0.5]])))
+    model._acting = False
+    model.save(tmp_path / "margin.zip")  # the margin travels with the model; the per-slot choices do not
+    loaded = KOIDDPG.load(tmp_path / "margin.zip")
+    assert loaded.margin == 1.0 and (loaded.bc_chosen == -1).all()
 
     env = wrapped_cartpole(cartpole_demo)
     for bad, match in (({"proposal_margin": -1.0}, "number >= 0 or 'calibrated'"),
