@@ -11,13 +11,18 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["format_steps", "report_steps_for", "steps_to", "summarise_runs"]
+__all__ = ["PAPER_TASKS", "TaskVerdict", "criteria_table", "format_steps", "judge_criteria", "report_steps_for",
+           "steps_to", "summarise_runs"]
+
+PAPER_TASKS = ("bin-picking-v3", "button-press-topdown-v3", "door-open-v3", "door-unlock-v3", "drawer-close-v3",
+               "drawer-open-v3")
 
 
 def steps_to(steps: np.ndarray, success: np.ndarray, threshold: float) -> int | None:
@@ -84,3 +89,116 @@ def format_steps(values: Sequence[int | None]) -> str:
     if not reached:
         return f"never (0/{len(values)})"
     return f"{np.mean(reached):.0f} ({len(reached)}/{len(values)})"
+
+
+@dataclass(frozen=True)
+class TaskVerdict:
+    """Issue 11's four criteria on one task, from :func:`summarise_runs` records (None: no record to judge).
+
+    ``final_at_least_bc``: KOI's final success, mean over seeds, is at least BC's (the step-0 evaluation).
+    ``no_collapse``: no evaluation of any KOI seed after step 0 falls more than ``max_fall`` below its BC.
+    ``reaches_target``: KOI's final success, mean over seeds, is at least ``target``.
+    ``ahead_of_rot``: KOI's mean success over all evaluations (mean over seeds) is above ROT's.
+    """
+
+    task: str
+    koi: Mapping[str, Any] | None
+    rot: Mapping[str, Any] | None
+    final_at_least_bc: bool | None
+    no_collapse: bool | None
+    reaches_target: bool | None
+    ahead_of_rot: bool | None
+
+
+def _final_success(record: Mapping[str, Any]) -> list[float | None]:
+    return [None if b is None or d is None else b + d
+            for b, d in zip(record["bc_success"], record["final_minus_bc"], strict=True)]
+
+
+def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_label: str,
+                   tasks: Sequence[str] = PAPER_TASKS, max_fall: float = 0.20, target: float = 0.80
+                   ) -> list[TaskVerdict]:
+    """Judge issue 11's criteria per task, KOI's runs being those labelled ``koi_label``, ROT's ``rot_label``.
+
+    Where several records share a task and label (one results file extending another), the one with the
+    most seeds is judged (the later one on a tie).
+
+    Example:
+        >>> koi = {"task": "drawer-close-v3", "method": "koi", "seeds": 1, "bc_success": [0.8],
+        ...        "worst_drop_below_bc": [0.1], "final_minus_bc": [0.2], "mean_success": {"mean": 0.9}}
+        >>> rot = {**koi, "method": "rot", "mean_success": {"mean": 0.7}}
+        >>> verdict, = judge_criteria([koi, rot], "koi", "rot", tasks=["drawer-close-v3"])
+        >>> verdict.final_at_least_bc, verdict.no_collapse, verdict.reaches_target, verdict.ahead_of_rot
+        (True, True, True, True)
+    """
+    chosen: dict[tuple[str, str], Mapping[str, Any]] = {}
+    for record in records:
+        key = (record["task"], record["method"])
+        if key not in chosen or record["seeds"] >= chosen[key]["seeds"]:
+            chosen[key] = record
+    verdicts = []
+    for task in tasks:
+        koi, rot = chosen.get((task, koi_label)), chosen.get((task, rot_label))
+        final_at_least_bc = no_collapse = reaches_target = ahead = None
+        if koi is not None and "bc_success" in koi:
+            finals, bcs = _final_success(koi), koi["bc_success"]
+            if None not in finals and None not in bcs:
+                final = float(np.mean([f for f in finals if f is not None]))
+                final_at_least_bc = bool(final >= np.mean(bcs) - 1e-9)
+                reaches_target = bool(final >= target - 1e-9)
+            drops = [d for d in koi["worst_drop_below_bc"] if d is not None]
+            no_collapse = bool(max(drops) <= max_fall + 1e-9) if drops else None
+        if koi is not None and rot is not None:
+            ahead = bool(koi["mean_success"]["mean"] > rot["mean_success"]["mean"])
+        verdicts.append(TaskVerdict(task, koi, rot, final_at_least_bc, no_collapse, reaches_target, ahead))
+    return verdicts
+
+
+def criteria_table(verdicts: Sequence[TaskVerdict], max_fall: float = 0.20, target: float = 0.80) -> str:
+    """A markdown table of :func:`judge_criteria`'s verdicts: one row per criterion, one column per task, and the
+    number of tasks meeting each; every cell shows the per-seed numbers it was judged on.
+
+    Example:
+        >>> print(criteria_table([TaskVerdict("t", None, None, None, None, None, None)]).splitlines()[0])
+        | criterion | t | tasks met |
+    """
+    def mark(value: bool | None) -> str:
+        return "not judged" if value is None else ("met" if value else "**not met**")
+
+    def seeds(values: Sequence[float | None], signed: bool = False) -> str:
+        return ", ".join("-" if v is None else (f"{v:+.2f}" if signed else f"{v:.2f}") for v in values)
+
+    def count(values: list[bool | None]) -> str:
+        judged = [v for v in values if v is not None]
+        return f"{sum(judged)} of {len(judged)}"
+
+    header = "| criterion | " + " | ".join(v.task for v in verdicts) + " | tasks met |"
+    rows = [header, "|" + "---|" * (len(verdicts) + 2)]
+    cells: dict[str, list[str]] = {"seeds (KOI / ROT)": [], "final >= BC": [], "no fall": [], "target": [],
+                                   "rot": []}
+    for v in verdicts:
+        koi, rot = v.koi, v.rot
+        cells["seeds (KOI / ROT)"].append(f"{koi['seeds'] if koi else 0} / {rot['seeds'] if rot else 0}")
+        if koi is None or "bc_success" not in koi:
+            for key in ("final >= BC", "no fall", "target"):
+                cells[key].append("not run")
+        else:
+            finals = _final_success(koi)
+            cells["final >= BC"].append(f"{mark(v.final_at_least_bc)}: {seeds(koi['final_minus_bc'], True)}")
+            cells["no fall"].append(f"{mark(v.no_collapse)}: {seeds(koi['worst_drop_below_bc'], True)}")
+            cells["target"].append(f"{mark(v.reaches_target)}: {seeds(finals)}")
+        cells["rot"].append("not run" if koi is None or rot is None else
+                            f"{mark(v.ahead_of_rot)}: {koi['mean_success']['mean']:.2f} against "
+                            f"{rot['mean_success']['mean']:.2f}")
+    names = {"seeds (KOI / ROT)": ("seeds (KOI / ROT)", None),
+             "final >= BC": ("KOI's final success (mean over seeds) at least BC's; per seed final - BC",
+                             [v.final_at_least_bc for v in verdicts]),
+             "no fall": (f"no evaluation more than {max_fall * 100:.0f} points below BC; per seed largest fall",
+                         [v.no_collapse for v in verdicts]),
+             "target": (f">= {target:.0%} success at the end (mean over seeds); per seed final",
+                        [v.reaches_target for v in verdicts]),
+             "rot": ("KOI ahead of ROT in mean success over all evaluations (means over seeds)",
+                     [v.ahead_of_rot for v in verdicts])}
+    for key, (name, values) in names.items():
+        rows.append(f"| {name} | " + " | ".join(cells[key]) + f" | {'' if values is None else count(values)} |")
+    return "\n".join(rows)

@@ -1,0 +1,60 @@
+"""The learning summaries and issue 11's criteria, from run directories as `koi-sb3 train` writes them."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from koi_sb3.summary import criteria_table, judge_criteria, summarise_runs
+
+
+def write_run(root: Path, task: str, label: str, seed: int, success: list[float]) -> Path:
+    run = root / task / label / f"seed{seed}"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"task": task, "method": label.split("[")[0]}))
+    rows = "".join(f"{10000 * i},{s},0.0,50\n" for i, s in enumerate(success))
+    (run / "evaluations.csv").write_text("step,success_rate,mean_return,episodes\n" + rows)
+    return run
+
+
+def summarise(root: Path, curves: dict[tuple[str, str], list[list[float]]]) -> list[dict]:
+    groups = {key: [write_run(root, *key, seed, s) for seed, s in enumerate(seeds)] for key, seeds in curves.items()}
+    return summarise_runs(groups, [10000, 20000])
+
+
+def test_criteria_follow_the_per_seed_curves(tmp_path: Path) -> None:
+    records = summarise(tmp_path, {
+        ("drawer-close-v3", "koi"): [[0.8, 0.6, 0.9], [0.6, 0.5, 0.9]],  # falls of 0.20 and 0.10: not > 20 points
+        ("drawer-close-v3", "rot"): [[0.8, 0.8, 0.8], [0.6, 0.6, 0.6]],
+        ("drawer-open-v3", "koi"): [[0.4, 0.1, 0.5], [0.4, 0.3, 0.3]],  # a 0.30 fall; final mean 0.4 = BC's
+        ("drawer-open-v3", "rot"): [[0.4, 0.4, 0.4], [0.4, 0.4, 0.4]],
+    })
+    close, open_, bins = judge_criteria(records, "koi", "rot", tasks=["drawer-close-v3", "drawer-open-v3",
+                                                                      "bin-picking-v3"])
+    assert (close.final_at_least_bc, close.no_collapse, close.reaches_target, close.ahead_of_rot) == \
+        (True, True, True, True)  # KOI's mean over evaluations (0.72) above ROT's (0.70)
+    assert (open_.final_at_least_bc, open_.no_collapse, open_.reaches_target, open_.ahead_of_rot) == \
+        (True, False, False, False)
+    assert (bins.koi, bins.final_at_least_bc, bins.ahead_of_rot) == (None, None, None)
+    table = criteria_table([close, open_, bins])
+    assert "**not met**: +0.30, +0.10" in table  # the per-seed falls the verdict was judged on
+    assert table.splitlines()[-1].endswith("| 1 of 2 |")  # ahead of ROT: judged on the two tasks with both
+    assert "not run" in table
+
+
+def test_the_record_with_most_seeds_is_judged(tmp_path: Path) -> None:
+    one = summarise(tmp_path / "a", {("door-open-v3", "koi"): [[0.2, 0.0]]})
+    three = summarise(tmp_path / "b", {("door-open-v3", "koi"): [[0.2, 0.2], [0.2, 0.3], [0.2, 0.4]]})
+    for records in (one + three, three + one):
+        verdict, = judge_criteria(records, "koi", "rot", tasks=["door-open-v3"])
+        assert verdict.koi is not None and verdict.koi["seeds"] == 3
+        assert verdict.final_at_least_bc and verdict.no_collapse and verdict.ahead_of_rot is None
+
+
+@pytest.mark.parametrize("falls, expected", [([0.2, 0.0], True), ([0.21, 0.0], False)])
+def test_a_fall_of_exactly_twenty_points_is_no_collapse(tmp_path: Path, falls: list[float],
+                                                        expected: bool) -> None:
+    curves = [[0.86, round(0.86 - f, 2), 0.9] for f in falls]
+    verdict, = judge_criteria(summarise(tmp_path, {("drawer-close-v3", "koi"): curves}), "koi", "rot",
+                              tasks=["drawer-close-v3"])
+    assert verdict.no_collapse is expected
