@@ -6,7 +6,9 @@ proposals, the policy that acts and is evaluated (``proposals``: per state which
 two the critic rates higher). For each it reports the success rate, the run's own OT return
 (its demos, key states and reward scale), the critic's ``Q(s, a)`` of the actions taken (min
 over heads), the discounted return those steps got to the episode's end and, for the proposals,
-how often the choice between the two policies changes from one step to the next. With rewards
+how often the choice between the two policies changes from one step to the next, and how the
+per-step gap ``Q - MC`` goes with the distance ``||pi(s) - pi_bc(s)||`` between the two proposals
+at the state (is the critic's error where the actor's action is far from BC's?). With rewards
 <= 0 the gap ``Q - MC`` above 0 is overestimation (a lower bound: the critic also counts
 what comes after the time limit). A critic that ranks the actor above BC while the actor's
 return is the lower one is the cause of a dip, not the reward.
@@ -45,6 +47,20 @@ from koi_sb3.wrapper import KOIRewardWrapper  # noqa: E402
 POLICIES = ("bc", "actor", "proposals")
 
 
+def error_by_distance(errors: np.ndarray, distances: np.ndarray) -> dict[str, Any]:
+    """How the critic's per-step error ``Q - MC`` (T,) goes with ``||pi(s) - pi_bc(s)||`` (T,) at the same states:
+    their correlation, the least-squares slope, and the mean error in each quarter of the distances."""
+    edges = np.quantile(distances, [0.25, 0.5, 0.75])
+    quarter = np.searchsorted(edges, distances, side="right")
+    spread = distances.std() > 0 and errors.std() > 0
+    return {"distance": float(distances.mean()),
+            "error_distance_corr": float(np.corrcoef(distances, errors)[0, 1]) if spread else 0.0,
+            "error_distance_slope": float(np.polyfit(distances, errors, 1)[0]) if spread else 0.0,
+            "distance_quartile_edges": [float(e) for e in edges],
+            "error_by_distance_quarter": [float(errors[quarter == k].mean()) if (quarter == k).any() else None
+                                          for k in range(4)]}
+
+
 def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
     """Per policy: success rate, OT return, mean Q of the actions taken, mean MC return, share of actor actions."""
     config = load_run_config(run_dir)
@@ -58,9 +74,10 @@ def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
     for policy in policies:
         env = make_task_env(config, evaluation=True)
         success, ot_returns, q_means, mc_means, actor_share, switches = [], [], [], [], [], []
+        step_errors, step_distances = [], []
         for _ in range(episodes):
             observation, _ = env.reset()
-            states, q_values, chose_actor, done = [], [], [], False
+            states, q_values, chose_actor, distances, done = [], [], [], [], False
             info: dict[str, Any] = {}
             while not done:
                 x = th.as_tensor(observation[None], dtype=th.float32)
@@ -70,6 +87,7 @@ def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
                 use_actor = {"bc": False, "actor": True, "proposals": q_actor >= q_bc}[policy]
                 q_values.append(q_actor if use_actor else q_bc)
                 chose_actor.append(use_actor)
+                distances.append(float(th.linalg.vector_norm(actor_action - bc_action)))
                 action = (actor_action if use_actor else bc_action).numpy()[0]
                 observation, _, terminated, truncated, info = env.step(action)
                 states.append(np.asarray(observation, dtype=np.float64))
@@ -78,14 +96,18 @@ def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
             success.append(bool(info.get("is_success", info.get("success", False))))
             ot_returns.append(float(rewards.sum()))
             q_means.append(float(np.mean(q_values)))
-            mc_means.append(float(discounted_returns(rewards, model.gamma).mean()))
+            mc = discounted_returns(rewards, model.gamma)
+            mc_means.append(float(mc.mean()))
+            step_errors.append(np.asarray(q_values) - mc)
+            step_distances.append(np.asarray(distances))
             actor_share.append(float(np.mean(chose_actor)))
             switches.append(float(np.mean(np.diff(np.asarray(chose_actor, dtype=int)) != 0)))
         env.close()
         record[policy] = {"success_rate": float(np.mean(success)), "ot_return": float(np.mean(ot_returns)),
                           "q": float(np.mean(q_means)), "mc_return": float(np.mean(mc_means)),
                           "overestimation": float(np.mean(q_means) - np.mean(mc_means)),
-                          "actor_share": float(np.mean(actor_share)), "switch_rate": float(np.mean(switches))}
+                          "actor_share": float(np.mean(actor_share)), "switch_rate": float(np.mean(switches)),
+                          **error_by_distance(np.concatenate(step_errors), np.concatenate(step_distances))}
     reward.close()
     return record
 
@@ -117,6 +139,16 @@ def main() -> None:
                 print(f"| {record['run']} | {policy} | {r['success_rate']:.2f} | {r['ot_return']:.2f} | {r['q']:.2f} | "
                       f"{r['mc_return']:.2f} | {r['overestimation']:+.2f} | {r['actor_share']:.2f} | "
                       f"{r['switch_rate']:.2f} |")
+    print("\n| run | policy | distance of the two proposals | corr(Q - MC, distance) | slope | "
+          "Q - MC by quarter of distance (nearest first) |")
+    print("|---|---|---|---|---|---|")
+    for record in records:
+        for policy in POLICIES:
+            if policy in record:
+                r = record[policy]
+                quarters = " / ".join("-" if e is None else f"{e:+.2f}" for e in r["error_by_distance_quarter"])
+                print(f"| {record['run']} | {policy} | {r['distance']:.2f} | {r['error_distance_corr']:+.2f} | "
+                      f"{r['error_distance_slope']:+.2f} | {quarters} |")
     print(f"wrote {out} ({elapsed:.0f} s)")
 
 
