@@ -5,8 +5,9 @@
         koi_rot_door_unlock_drawer_close paper_protocol_bin_picking s10_rot_bin_picking
 
 Each NAME is docs/results/NAME.json (or a path to a .json file). KOI's runs are the records labelled
---koi, ROT's those labelled --rot; BC is each KOI run's step-0 evaluation. Prints a markdown table
-(koi_sb3.summary.criteria_table) and a one-line count.
+--koi, ROT's those labelled --rot; BC is each KOI run's step-0 evaluation. With --pool, records of
+one task and label from several files are pooled as disjoint seeds (give each seed in one file only).
+Prints a markdown table (koi_sb3.summary.criteria_table) and a one-line count.
 """
 
 from __future__ import annotations
@@ -34,13 +35,16 @@ def main() -> None:
     parser.add_argument("--koi", required=True, help="label of KOI's runs, e.g. koi[ibrl-relative]")
     parser.add_argument("--rot", required=True, help="label of ROT's runs, e.g. rot[ibrl-relative]")
     parser.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS))
+    parser.add_argument("--pool", action="store_true",
+                        help="pool records of one task and label from several files as disjoint seeds (default: "
+                             "judge the one with the most seeds)")
     args = parser.parse_args()
     records = [row for name in args.results for row in json.loads(results_path(name).read_text())["results"]]
     labels = sorted({row["method"] for row in records})
     for label in (args.koi, args.rot):
         if label not in labels:
             raise SystemExit(f"no run labelled {label!r} in the results given; their labels: {', '.join(labels)}")
-    verdicts = judge_criteria(records, args.koi, args.rot, tasks=args.tasks)
+    verdicts = judge_criteria(records, args.koi, args.rot, tasks=args.tasks, pool=args.pool)
     print(criteria_table(verdicts))
     met = {name: sum(bool(getattr(v, name)) for v in verdicts)
            for name in ("final_at_least_bc", "no_collapse", "reaches_target", "ahead_of_rot")}

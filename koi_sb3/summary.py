@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PAPER_TASKS", "TaskVerdict", "criteria_table", "format_steps", "judge_criteria", "report_steps_for",
-           "steps_to", "summarise_runs"]
+__all__ = ["PAPER_TASKS", "TaskVerdict", "criteria_table", "format_steps", "judge_criteria", "pool_records",
+           "report_steps_for", "steps_to", "summarise_runs"]
 
 PAPER_TASKS = ("bin-picking-v3", "button-press-topdown-v3", "door-open-v3", "door-unlock-v3", "drawer-close-v3",
                "drawer-open-v3")
@@ -91,6 +91,45 @@ def format_steps(values: Sequence[int | None]) -> str:
     return f"{np.mean(reached):.0f} ({len(reached)}/{len(values)})"
 
 
+def _pooled_stat(parts: Sequence[tuple[int, Mapping[str, float]]]) -> dict[str, float]:
+    """Mean and (population) std over all seeds of ``(seeds, {"mean", "std"})`` parts of disjoint seeds."""
+    total = sum(n for n, _ in parts)
+    mean = sum(n * stat["mean"] for n, stat in parts) / total
+    square = sum(n * (stat["std"] ** 2 + stat["mean"] ** 2) for n, stat in parts) / total
+    return {"mean": mean, "std": float(np.sqrt(max(square - mean**2, 0.0)))}
+
+
+def pool_records(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One :func:`summarise_runs` record from records of one task and label that hold *disjoint* seeds (for
+    instance two batches of seeds run in different sessions): per-seed lists are joined, means and stds over
+    seeds are those of all the seeds together.
+
+    Example:
+        >>> a = {"task": "t", "method": "rot", "seeds": 2, "success_at": {"10": {"mean": 0.2, "std": 0.1}},
+        ...      "mean_success": {"mean": 0.2, "std": 0.1}, "bc_success": [0.1, 0.3]}
+        >>> b = {**a, "seeds": 1, "success_at": {"10": {"mean": 0.5, "std": 0.0}},
+        ...      "mean_success": {"mean": 0.5, "std": 0.0}, "bc_success": [0.2]}
+        >>> pooled = pool_records([a, b])
+        >>> pooled["seeds"], round(pooled["mean_success"]["mean"], 2), pooled["bc_success"]
+        (3, 0.3, [0.1, 0.3, 0.2])
+    """
+    first = records[0]
+    if len({(r["task"], r["method"]) for r in records}) != 1:
+        raise ValueError("pool_records takes records of one task and label, got "
+                         + ", ".join(sorted({f"{r['task']} {r['method']}" for r in records})))
+    steps = list(first["success_at"])
+    if any(list(r["success_at"]) != steps for r in records):
+        raise ValueError(f"records of {first['task']} {first['method']} report success at different steps")
+    pooled: dict[str, Any] = {**first, "seeds": sum(r["seeds"] for r in records)}
+    pooled["success_at"] = {step: _pooled_stat([(r["seeds"], r["success_at"][step]) for r in records])
+                            for step in steps}
+    pooled["mean_success"] = _pooled_stat([(r["seeds"], r["mean_success"]) for r in records])
+    for key, value in first.items():
+        if isinstance(value, list):
+            pooled[key] = [v for r in records for v in r.get(key, [None] * r["seeds"])]
+    return pooled
+
+
 @dataclass(frozen=True)
 class TaskVerdict:
     """Issue 11's four criteria on one task, from :func:`summarise_runs` records (None: no record to judge).
@@ -116,12 +155,13 @@ def _final_success(record: Mapping[str, Any]) -> list[float | None]:
 
 
 def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_label: str,
-                   tasks: Sequence[str] = PAPER_TASKS, max_fall: float = 0.20, target: float = 0.80
-                   ) -> list[TaskVerdict]:
+                   tasks: Sequence[str] = PAPER_TASKS, max_fall: float = 0.20, target: float = 0.80,
+                   pool: bool = False) -> list[TaskVerdict]:
     """Judge issue 11's criteria per task, KOI's runs being those labelled ``koi_label``, ROT's ``rot_label``.
 
-    Where several records share a task and label (one results file extending another), the one with the
-    most seeds is judged (the later one on a tie).
+    Where several records share a task and label, the one with the most seeds is judged (the later one on
+    a tie: one results file extending another), or with ``pool=True`` they are pooled as disjoint seeds
+    (:func:`pool_records`; for batches of seeds run separately).
 
     Example:
         >>> koi = {"task": "drawer-close-v3", "method": "koi", "seeds": 1, "bc_success": [0.8],
@@ -131,11 +171,12 @@ def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_lab
         >>> verdict.final_at_least_bc, verdict.no_collapse, verdict.reaches_target, verdict.ahead_of_rot
         (True, True, True, True)
     """
-    chosen: dict[tuple[str, str], Mapping[str, Any]] = {}
+    grouped: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
     for record in records:
-        key = (record["task"], record["method"])
-        if key not in chosen or record["seeds"] >= chosen[key]["seeds"]:
-            chosen[key] = record
+        grouped.setdefault((record["task"], record["method"]), []).append(record)
+    chosen: dict[tuple[str, str], Mapping[str, Any]] = {
+        key: pool_records(group) if pool else max(reversed(group), key=lambda r: r["seeds"])
+        for key, group in grouped.items()}
     verdicts = []
     for task in tasks:
         koi, rot = chosen.get((task, koi_label)), chosen.get((task, rot_label))

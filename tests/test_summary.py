@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from koi_sb3.summary import criteria_table, judge_criteria, summarise_runs
+from koi_sb3.summary import criteria_table, judge_criteria, pool_records, summarise_runs
 
 
 def write_run(root: Path, task: str, label: str, seed: int, success: list[float]) -> Path:
@@ -58,3 +58,20 @@ def test_a_fall_of_exactly_twenty_points_is_no_collapse(tmp_path: Path, falls: l
     verdict, = judge_criteria(summarise(tmp_path, {("drawer-close-v3", "koi"): curves}), "koi", "rot",
                               tasks=["drawer-close-v3"])
     assert verdict.no_collapse is expected
+
+
+def test_pooled_batches_of_seeds_equal_one_summary_of_all(tmp_path: Path) -> None:
+    curves = [[0.2, 0.0, 0.4], [0.3, 0.5, 0.1], [0.1, 0.1, 0.6]]
+    whole, = summarise(tmp_path / "all", {("door-open-v3", "rot"): curves})
+    first, = summarise(tmp_path / "first", {("door-open-v3", "rot"): curves[:2]})
+    last, = summarise(tmp_path / "last", {("door-open-v3", "rot"): curves[2:]})
+    pooled = pool_records([first, last])
+    for key in ("seeds", "bc_success", "worst_drop_below_bc", "final_minus_bc", "steps_to_50", "last_step"):
+        assert pooled[key] == whole[key]
+    for stat in ("mean", "std"):
+        assert pooled["mean_success"][stat] == pytest.approx(whole["mean_success"][stat])
+        assert pooled["success_at"]["20000"][stat] == pytest.approx(whole["success_at"]["20000"][stat])
+    verdict, = judge_criteria([first, last], "koi", "rot", tasks=["door-open-v3"], pool=True)
+    assert verdict.rot is not None and verdict.rot["seeds"] == 3
+    with pytest.raises(ValueError, match="one task and label"):
+        pool_records([first, {**last, "method": "koi"}])
