@@ -147,6 +147,8 @@ class TaskVerdict:
     no_collapse: bool | None
     reaches_target: bool | None
     ahead_of_rot: bool | None
+    max_fall: float = 0.20
+    target: float = 0.80
 
 
 def _final_success(record: Mapping[str, Any]) -> list[float | None]:
@@ -191,13 +193,15 @@ def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_lab
             no_collapse = bool(max(drops) <= max_fall + 1e-9) if drops else None
         if koi is not None and rot is not None:
             ahead = bool(koi["mean_success"]["mean"] > rot["mean_success"]["mean"])
-        verdicts.append(TaskVerdict(task, koi, rot, final_at_least_bc, no_collapse, reaches_target, ahead))
+        verdicts.append(TaskVerdict(task, koi, rot, final_at_least_bc, no_collapse, reaches_target, ahead,
+                                    max_fall, target))
     return verdicts
 
 
-def criteria_table(verdicts: Sequence[TaskVerdict], max_fall: float = 0.20, target: float = 0.80) -> str:
+def criteria_table(verdicts: Sequence[TaskVerdict]) -> str:
     """A markdown table of :func:`judge_criteria`'s verdicts: one row per criterion, one column per task, and the
-    number of tasks meeting each; every cell shows the per-seed numbers it was judged on.
+    number of tasks meeting each; every cell shows the per-seed numbers it was judged on (the thresholds are
+    the first verdict's).
 
     Example:
         >>> print(criteria_table([TaskVerdict("t", None, None, None, None, None, None)]).splitlines()[0])
@@ -213,6 +217,7 @@ def criteria_table(verdicts: Sequence[TaskVerdict], max_fall: float = 0.20, targ
         judged = [v for v in values if v is not None]
         return f"{sum(judged)} of {len(judged)}"
 
+    max_fall, target = (verdicts[0].max_fall, verdicts[0].target) if verdicts else (0.20, 0.80)
     header = "| criterion | " + " | ".join(v.task for v in verdicts) + " | tasks met |"
     rows = [header, "|" + "---|" * (len(verdicts) + 2)]
     cells: dict[str, list[str]] = {"seeds (KOI / ROT)": [], "final >= BC": [], "no fall": [], "target": [],
