@@ -9,7 +9,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
-if "$PY" -c 'import libero.libero, robosuite, bddl' 2>/dev/null && "$PY" -m koi_sb3.suites.libero --check 2>/dev/null; then
+# Already set up? Import LIBERO through koi_sb3 (which writes LIBERO's config first): a bare `import libero.libero`
+# asks for a dataset folder with input(), which fails without a terminal and waits for an answer with one.
+if "$PY" -c 'import robosuite, bddl; from koi_sb3.suites.libero import import_libero; import_libero()' 2>/dev/null \
+    && "$PY" -m koi_sb3.suites.libero --check 2>/dev/null; then
   exit 0
 fi
 "$PY" -m pip install -q --no-deps libero==0.1.1 robosuite==1.4.0 bddl==1.0.1 numba llvmlite easydict termcolor future \
