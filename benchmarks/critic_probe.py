@@ -40,9 +40,8 @@ from koi_sb3.algorithm import KOIDDPG  # noqa: E402
 from koi_sb3.buffers import discounted_returns  # noqa: E402
 from koi_sb3.demos import load_demos  # noqa: E402
 from koi_sb3.keystates import load_key_states  # noqa: E402
-from koi_sb3.pipeline import build_training_env, make_task_env  # noqa: E402
+from koi_sb3.pipeline import build_reward_env, learner_inputs, make_task_env  # noqa: E402
 from koi_sb3.run_dir import load_run_config  # noqa: E402
-from koi_sb3.wrapper import KOIRewardWrapper  # noqa: E402
 
 POLICIES = ("bc", "actor", "proposals")
 
@@ -67,8 +66,8 @@ def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
     demos = load_demos(run_dir / "demos.npz")
     scale = json.loads((run_dir / "checkpoints" / "state.json").read_text())["reward_scale"]
     model = KOIDDPG.load(run_dir / model_file, device="cpu")
-    reward = build_training_env(config, demos, load_key_states(run_dir / "keystates.json", demos), reward_scale=scale)
-    assert isinstance(reward, KOIRewardWrapper)  # state observations: the env computes the rewards
+    reward = build_reward_env(config, demos, load_key_states(run_dir / "keystates.json", demos), reward_scale=scale)
+    inputs = learner_inputs(config)
     record: dict[str, Any] = {"run": str(run_dir), "model": model_file, "task": config.task, "episodes": episodes}
     policies = POLICIES if model.bc_proposals else POLICIES[:2]
     for policy in policies:
@@ -80,7 +79,7 @@ def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
             states, q_values, chose_actor, distances, done = [], [], [], [], False
             info: dict[str, Any] = {}
             while not done:
-                x = th.as_tensor(observation[None], dtype=th.float32)
+                x = th.as_tensor(inputs(observation)[None], dtype=th.float32)
                 with th.no_grad():
                     actor_action, bc_action = model.actor(x), model.bc_actor(x)
                     q_actor, q_bc = model._q(x, actor_action).item(), model._q(x, bc_action).item()

@@ -36,9 +36,8 @@ from cost import machine  # noqa: E402 (benchmarks/ is the script's folder)
 from koi_sb3.algorithm import KOIDDPG  # noqa: E402
 from koi_sb3.demos import load_demos  # noqa: E402
 from koi_sb3.keystates import load_key_states  # noqa: E402
-from koi_sb3.pipeline import build_training_env, key_states_for, make_task_env  # noqa: E402
+from koi_sb3.pipeline import build_reward_env, key_states_for, learner_inputs, make_task_env  # noqa: E402
 from koi_sb3.run_dir import load_run_config  # noqa: E402
-from koi_sb3.wrapper import KOIRewardWrapper  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -56,7 +55,7 @@ def rollouts(model: KOIDDPG, config: Any, episodes: int, noise: float, policy: s
              rng: np.random.Generator) -> list[tuple[np.ndarray, bool, float]]:
     """(observations reached (T, d), success at the last step, env return) per noisy episode."""
     actor = model.bc_actor if policy == "bc" else model.actor
-    env = make_task_env(config)
+    env, inputs = make_task_env(config), learner_inputs(config)
     env.reset(seed=config.seed + 20_000)  # apart from training's and evaluation's draws
     out = []
     for _ in range(episodes):
@@ -65,7 +64,7 @@ def rollouts(model: KOIDDPG, config: Any, episodes: int, noise: float, policy: s
         info: dict[str, Any] = {}
         while not done:
             with th.no_grad():
-                action = actor(th.as_tensor(observation[None], dtype=th.float32)).numpy()[0]
+                action = actor(th.as_tensor(inputs(observation)[None], dtype=th.float32)).numpy()[0]
             action = np.clip(action + noise * rng.standard_normal(action.shape), -1, 1)
             observation, reward, terminated, truncated, info = env.step(action)
             states.append(np.asarray(observation, dtype=np.float64))
@@ -91,8 +90,7 @@ def separation(run_dir: Path, episodes: int, noise: float, policy: str) -> dict[
     record["env return"] = {"mean_success": _mean(env_returns[success]), "mean_failure": _mean(env_returns[~success]),
                             "auc": auc(env_returns[success], env_returns[~success])}
     for name, key_states in rewards.items():
-        wrapper = build_training_env(config, demos, key_states, reward_scale=scale)
-        assert isinstance(wrapper, KOIRewardWrapper)  # state observations: the env computes the rewards
+        wrapper = build_reward_env(config, demos, key_states, reward_scale=scale)
         returns = np.array([float(wrapper.episode_rewards(states)["rewards"].sum()) for states, _, _ in episodes_])
         wrapper.close()
         record[name] = {"mean_success": _mean(returns[success]), "mean_failure": _mean(returns[~success]),

@@ -542,8 +542,8 @@ def evaluate(
     """Success rate and return of a trained model, as a table."""
     from koi_sb3.algorithm import KOIDDPG
     from koi_sb3.demos import save_demos
-    from koi_sb3.evaluation import evaluate_success, record_rollout
-    from koi_sb3.pipeline import make_task_env
+    from koi_sb3.evaluation import InputMappedPolicy, evaluate_success, record_rollout
+    from koi_sb3.pipeline import learner_inputs, make_task_env
     from koi_sb3.run_dir import load_run_config
     from koi_sb3.suites import get_suite
 
@@ -560,8 +560,8 @@ def evaluate(
     if env_kwargs is not None:
         config = replace(config, env_kwargs=parse_env_kwargs(env_kwargs))
     get_suite(config.suite).check_task(config.task)
-    environment = make_task_env(config, evaluation=True)
-    agent = KOIDDPG.load(model, env=None)
+    environment = make_task_env(config, evaluation=True)  # the full observations: a saved rollout is a demo
+    agent = InputMappedPolicy(KOIDDPG.load(model, env=None), learner_inputs(config))
     result = evaluate_success(agent, environment, episodes)
     table = Table("task", "episodes", "success rate", "mean return")
     table.add_row(escape(config.task), str(episodes), f"{result.success_rate:.0%}", f"{result.mean_return:.1f}")

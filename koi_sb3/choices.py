@@ -18,9 +18,9 @@ from typing import Any, Literal, get_args
 
 __all__ = [
     "BC_LOSS_FORMS", "BC_WEIGHT_MODES", "FEATURES", "MARGINAL_PRESETS", "MOTION_SOURCES", "NETWORKS",
-    "OBSERVATION_MODES", "PIXEL_REWARD_FEATURES", "PRECISIONS", "SEMANTIC_SOURCES", "BCLossForm", "BCWeightMode",
-    "Features", "MarginalPreset", "MotionSource", "NetShape", "ObservationMode", "PixelRewardFeatures", "Precision",
-    "SemanticSourceName", "check_choice",
+    "OBSERVATION_MODES", "PIXEL_REWARD_FEATURES", "POLICY_INPUTS", "PRECISIONS", "SEMANTIC_SOURCES", "BCLossForm",
+    "BCWeightMode", "Features", "MarginalPreset", "MotionSource", "NetShape", "ObservationMode", "PixelRewardFeatures",
+    "PolicyInputs", "Precision", "SemanticSourceName", "check_choice",
 ]
 
 BCWeightMode = Literal["qfilter", "constant", "linear", "off"]
@@ -31,6 +31,7 @@ MarginalPreset = Literal["public-code", "paper"]
 SemanticSourceName = Literal["info", "manual", "uniform", "uvd", "vlm"]
 Features = Literal["relative", "standardized", "raw"]
 ObservationMode = Literal["state", "pixels", "pixels+state"]
+PolicyInputs = Literal["observation", "relative"]
 PixelRewardFeatures = Literal["target-encoder", "random-encoder", "raw"]
 NetShape = Literal["sb3", "public-code"]
 ConservativeForm = Literal["cql", "cal-ql"]
@@ -43,6 +44,7 @@ MARGINAL_PRESETS: tuple[MarginalPreset, ...] = get_args(MarginalPreset)
 SEMANTIC_SOURCES: tuple[SemanticSourceName, ...] = get_args(SemanticSourceName)
 FEATURES: tuple[Features, ...] = get_args(Features)
 OBSERVATION_MODES: tuple[ObservationMode, ...] = get_args(ObservationMode)
+POLICY_INPUTS: tuple[PolicyInputs, ...] = get_args(PolicyInputs)
 NETWORKS: tuple[NetShape, ...] = get_args(NetShape)
 CONSERVATIVE_FORMS: tuple[ConservativeForm, ...] = get_args(ConservativeForm)
 PIXEL_REWARD_FEATURES: tuple[PixelRewardFeatures, ...] = get_args(PixelRewardFeatures)

@@ -26,6 +26,7 @@ from koi_sb3.choices import (
     NETWORKS,
     OBSERVATION_MODES,
     PIXEL_REWARD_FEATURES,
+    POLICY_INPUTS,
     PRECISIONS,
     SEMANTIC_SOURCES,
     BCLossForm,
@@ -37,6 +38,7 @@ from koi_sb3.choices import (
     NetShape,
     ObservationMode,
     PixelRewardFeatures,
+    PolicyInputs,
     Precision,
     SemanticSourceName,
     check_choice,
@@ -96,6 +98,11 @@ class TrainConfig:
     obs: ObservationMode = "state"
     """Observation mode: state (the env's own observation vector) | pixels (the last frame_stack rendered frames,
     channel-first uint8) | pixels+state (a Dict of both; the suite says which it has)."""
+    policy_inputs: PolicyInputs = "observation"
+    """What the actor and critic see of a state observation: observation (the env's vector as it is) | relative
+    (Meta-World: hand minus object, object minus goal, the gripper and the object's orientation, 11 values that do
+    not move with the task variation: koi_sb3.features.relative_state). The OT reward and the key states still
+    come from the full observation."""
     frame_stack: int = 3
     """Frames per pixel observation (the paper's 3)."""
     image_size: int = 84
@@ -263,6 +270,10 @@ class TrainConfig:
         check_choice("net", self.net, NETWORKS)
         check_choice("conservative_form", self.conservative_form, CONSERVATIVE_FORMS)
         check_choice("obs", self.obs, OBSERVATION_MODES)
+        check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
+        if self.policy_inputs != "observation" and self.obs != "state":
+            raise ValueError(f"policy_inputs={self.policy_inputs} maps state observations; obs={self.obs} has "
+                             "pixels: use policy_inputs=observation")
         check_choice("pixel_reward_features", self.pixel_reward_features, PIXEL_REWARD_FEATURES)
         if self.augmentation_pad < 0:
             raise ValueError(f"`augmentation_pad` must be >= 0, got {self.augmentation_pad}")

@@ -27,8 +27,8 @@ from koi_sb3._files import atomic_path
 from koi_sb3.demos import Demonstration
 from koi_sb3.pixels import PIXELS_KEY
 
-__all__ = ["EVALUATIONS_HEADER", "EvaluationResult", "drop_evaluations_after", "evaluate_success",
-           "last_evaluation", "record_evaluation", "record_rollout"]
+__all__ = ["EVALUATIONS_HEADER", "EvaluationResult", "InputMappedPolicy", "drop_evaluations_after",
+           "evaluate_success", "last_evaluation", "record_evaluation", "record_rollout"]
 
 EVALUATIONS_HEADER = ("step", "success_rate", "mean_return", "episodes")
 
@@ -41,6 +41,25 @@ class EvaluationResult:
     mean_return: float
     successes: tuple[bool, ...]
     returns: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class InputMappedPolicy:
+    """A model that acts on ``transform(observation)``, to run on the suite's own env (full observations kept).
+
+    Example:
+        >>> class Echo:
+        ...     def predict(self, observation, deterministic=True):
+        ...         return observation, None
+        >>> InputMappedPolicy(Echo(), lambda o: o[:1]).predict(np.array([0.5, 2.0]))[0]
+        array([0.5])
+    """
+
+    model: Any
+    transform: Callable[[np.ndarray], np.ndarray]
+
+    def predict(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, Any]:
+        return self.model.predict(self.transform(observation), deterministic=deterministic)
 
 
 def record_rollout(model: Any, env: Any) -> tuple[Demonstration, float, bool]:

@@ -16,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Featurizer", "RelativeMetaWorldFeatures", "Standardizer"]
+__all__ = ["Featurizer", "RelativeMetaWorldFeatures", "Standardizer", "relative_state"]
 
 
 class Featurizer(Protocol):
@@ -96,3 +96,28 @@ class RelativeMetaWorldFeatures:
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
         return self.standardizer(self.relative(observations))
+
+
+def relative_state(observations: np.ndarray) -> np.ndarray:
+    """``(..., 39) -> (..., 11)``: a Meta-World state as the policy inputs ``policy_inputs=relative``.
+
+    Hand minus object, object minus goal, the gripper and the object's quaternion: what the
+    scripted experts act on, and nothing that moves with the task variation, so a policy cloned
+    from one variation's demo meets the same inputs on the others. The previous frame's
+    positions (``[18:36]``) are left out: a policy that sees its last displacement can copy it
+    instead of acting on the state (docs/benchmarks.md measures both).
+
+    Example:
+        >>> obs = np.random.default_rng(0).normal(size=(5, 39))
+        >>> relative_state(obs).shape, relative_state(obs[0]).shape
+        ((5, 11), (11,))
+        >>> moved = obs.copy(); moved[:, [0, 4, 36]] += 0.3  # hand, object and goal moved along x
+        >>> bool(np.allclose(relative_state(moved), relative_state(obs)))
+        True
+    """
+    obs = np.asarray(observations, dtype=np.float64)
+    if obs.shape[-1:] != (39,):
+        raise ValueError(f"relative Meta-World inputs need 39-value observations, got shape {obs.shape}")
+    hand, gripper, obj, quaternion, goal = obs[..., 0:3], obs[..., 3:4], obs[..., 4:7], obs[..., 7:11], obs[..., 36:39]
+    return np.concatenate([hand - obj, obj - goal, gripper, quaternion], axis=-1)
+

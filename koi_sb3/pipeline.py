@@ -24,7 +24,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -72,8 +72,9 @@ from koi_sb3.run_dir import (
 from koi_sb3.suites import Suite, get_suite
 from koi_sb3.wrapper import KOIRewardWrapper
 
-__all__ = ["TrainResult", "build_learned_reward", "build_model", "build_training_env", "check_demos_fit",
-           "collect_demos", "key_states_for", "make_semantic_source", "make_task_env", "observation_demos", "train"]
+__all__ = ["TrainResult", "build_learned_reward", "build_model", "build_reward_env", "build_training_env",
+           "check_demos_fit", "collect_demos", "key_states_for", "learner_env", "learner_inputs", "make_learner_env",
+           "make_semantic_source", "make_task_env", "observation_demos", "train"]
 
 
 # ---- demonstrations and key states --------------------------------------------------------------
@@ -154,16 +155,52 @@ def make_task_env(config: TrainConfig, *, evaluation: bool = False) -> gym.Env[A
     return get_suite(config.suite).make_env(config, evaluation=evaluation)
 
 
+def learner_inputs(config: TrainConfig) -> Callable[[np.ndarray], np.ndarray]:
+    """The map from the suite's observations ``(..., d)`` to what the actor and critic see (``policy_inputs``).
+
+    Example:
+        >>> from koi_sb3.config import TrainConfig
+        >>> learner_inputs(TrainConfig(policy_inputs="relative"))(np.zeros(39)).shape
+        (11,)
+    """
+    transform = get_suite(config.suite).input_map(config)
+    return (lambda observations: observations) if transform is None else transform
+
+
+def learner_env(config: TrainConfig, env: gym.Env[Any, Any]) -> gym.Env[Any, Any]:
+    """``env`` with the observations the learner sees: itself, or wrapped in gymnasium's ``TransformObservation``.
+
+    Wrap outside :class:`KOIRewardWrapper`: the OT reward keeps comparing the full observations.
+    """
+    transform = get_suite(config.suite).input_map(config)
+    if transform is None:
+        return env
+    shape = transform(np.zeros(gym.spaces.flatdim(env.observation_space))).shape
+    space = gym.spaces.Box(-np.inf, np.inf, shape, np.float64)
+    return gym.wrappers.TransformObservation(env, transform, space)
+
+
+def make_learner_env(config: TrainConfig, *, evaluation: bool = False) -> gym.Env[Any, Any]:
+    """:func:`make_task_env` with the learner's observations (:func:`learner_env`): what a model acts on."""
+    return learner_env(config, make_task_env(config, evaluation=evaluation))
+
+
 def build_training_env(config: TrainConfig, demos: Sequence[Demonstration], key_states: Sequence[KeyStates],
                        reward_scale: float | None = None) -> gym.Env[Any, Any]:
-    """The suite's env wrapped for OT rewards, as `train` uses it.
+    """The suite's env wrapped for OT rewards and the learner's inputs, as `train` uses it.
 
     With pixel observations the env comes unwrapped: the learner computes the rewards on its
     own features (:func:`build_learned_reward`).
     """
-    suite = get_suite(config.suite)
     if config.obs != "state":
-        return suite.make_env(config)
+        return get_suite(config.suite).make_env(config)
+    return learner_env(config, build_reward_env(config, demos, key_states, reward_scale))
+
+
+def build_reward_env(config: TrainConfig, demos: Sequence[Demonstration], key_states: Sequence[KeyStates],
+                     reward_scale: float | None = None) -> KOIRewardWrapper:
+    """The suite's env in :class:`KOIRewardWrapper` (state observations): the OT reward of the full observations."""
+    suite = get_suite(config.suite)
     scaler = RewardScaler(target=config.reward_target, fixed_scale=reward_scale)
     return KOIRewardWrapper(suite.make_env(config), demos, [k.weights for k in key_states],
                             featurizer=suite.featurizer(config, demos), reward_scale=scaler)
@@ -171,9 +208,13 @@ def build_training_env(config: TrainConfig, demos: Sequence[Demonstration], key_
 
 def observation_demos(config: TrainConfig, demos: Sequence[Demonstration],
                       observation_space: gym.spaces.Space[Any]) -> list[Demonstration]:
-    """The demos with the env's observations: as recorded for ``obs=state``, stacked frames for pixels."""
+    """The demos with the learner's observations: as recorded (or through ``policy_inputs``) for ``obs=state``,
+    stacked frames for pixels."""
     if config.obs == "state":
-        return list(demos)
+        transform = get_suite(config.suite).input_map(config)
+        if transform is None:
+            return list(demos)
+        return [replace(demo, observations=transform(demo.observations)) for demo in demos]
     return pixel_demos(demos, observation_space, config.frame_stack)
 
 
@@ -252,7 +293,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
     demos, key_states = _load_run_inputs(run_dir, config) if resume else _start_run(run_dir, config)
     env = build_training_env(config, demos, key_states, read_state(run_dir).get("reward_scale"))
     with contextlib.closing(env):  # a rendering env holds a GL context: release it before exit
-        eval_env = functools.partial(make_task_env, config, evaluation=True)  # fresh each time: the same starts
+        eval_env = functools.partial(make_learner_env, config, evaluation=True)  # fresh each time: the same starts
         evaluations = run_dir / "evaluations.csv"
         on_result = None if progress is None else progress.evaluated
         if resume:
@@ -329,7 +370,7 @@ def _start_run(run_dir: Path, config: TrainConfig) -> tuple[list[Demonstration],
 
 
 def _check_demos(suite: Suite, config: TrainConfig, demos: list[Demonstration], path: Path) -> list[Demonstration]:
-    env = suite.make_env(config)
+    env = learner_env(config, suite.make_env(config))
     try:
         where = f"{path} does not fit env {config.task!r}"
         try:

@@ -1,10 +1,14 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 from clitools import invoke
 
+from koi_sb3.algorithm import KOIDDPG
 from koi_sb3.config import TrainConfig
+from koi_sb3.demos import load_demos
+from koi_sb3.features import relative_state
 from koi_sb3.pipeline import train
 
 TINY = ["--set", "max_episode_steps=60", "--set", "learning_starts=100", "--set", "batch_size=64",
@@ -146,6 +150,27 @@ def test_train_evaluate_reward_plot(demo_file, tmp_path):
     assert result.exit_code == 0 and "diag[koi].png" in result.output and (tmp_path / "diag[koi].png").exists()
     result = invoke("diagnose", tmp_path)
     assert result.exit_code == 2 and "is not a run directory" in result.output
+
+
+def test_relative_policy_inputs_train_on_full_observations_for_the_reward(demo_file, tmp_path):
+    """The learner sees 11 relative values; the OT reward, the demos on disk and saved rollouts keep all 39."""
+    run = tmp_path / "run"
+    result = invoke("train", "--steps", "300", "--out", run, "--demos", demo_file, "--set", "policy_inputs=relative",
+                    *TINY)
+    assert result.exit_code == 0, result.output
+    model = KOIDDPG.load(run / "final_model.zip", device="cpu")
+    assert model.observation_space.shape == (11,)
+    demo = load_demos(demo_file)[0]
+    assert np.allclose(model.demo_states[:len(demo.observations)].numpy(), relative_state(demo.observations), atol=1e-6)
+    progress = csv.DictReader((run / "logs/from_step_0/progress.csv").open())
+    rewards = [float(row["rollout/ot_reward_mean"]) for row in progress if row.get("rollout/ot_reward_mean")]
+    assert rewards and all(np.isfinite(rewards))  # the OT reward ran (on the 39 values: its features need them)
+    rollout = tmp_path / "rollout.npz"
+    result = invoke("evaluate", run / "final_model.zip", "--episodes", "1", "--save-rollout", rollout)
+    assert result.exit_code == 0, result.output
+    assert load_demos(rollout)[0].observations.shape[1] == 39  # a demo for `koi-sb3 reward`, like any other
+    result = invoke("train", "--out", tmp_path / "pixels", "--obs", "pixels", "--set", "policy_inputs=relative")
+    assert result.exit_code == 2 and "policy_inputs=relative maps state observations" in result.output
 
 
 class InterruptAt:

@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import abc
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
+import numpy as np
 
 from koi_sb3.choices import check_choice
 from koi_sb3.demos import Demonstration
@@ -51,6 +52,7 @@ class Suite(abc.ABC):
         observation_modes: the ``TrainConfig.obs`` values the suite can make envs for.
         features: the ``TrainConfig.features`` values it supports (``relative`` is Meta-World's).
         has_expert: whether :meth:`record_expert_demos` can record demos (a run without ``demos`` needs it).
+        policy_inputs: the ``TrainConfig.policy_inputs`` values it supports (:meth:`input_map`).
     """
 
     name: ClassVar[str]
@@ -58,6 +60,7 @@ class Suite(abc.ABC):
     observation_modes: ClassVar[tuple[str, ...]] = ("state",)
     features: ClassVar[tuple[str, ...]] = ("standardized", "raw")
     has_expert: ClassVar[bool] = False
+    policy_inputs: ClassVar[tuple[str, ...]] = ("observation",)
 
     @abc.abstractmethod
     def check_task(self, task: str) -> None:
@@ -77,6 +80,12 @@ class Suite(abc.ABC):
         check_choice(f"protocol for suite {self.name}", config.protocol, self.protocols)
         check_choice(f"obs for suite {self.name}", config.obs, self.observation_modes)
         check_choice(f"features for suite {self.name}", config.features, self.features)
+        check_choice(f"policy_inputs for suite {self.name}", config.policy_inputs, self.policy_inputs)
+
+    def input_map(self, config: TrainConfig) -> Callable[[np.ndarray], np.ndarray] | None:
+        """What the actor and critic see of an observation ``(..., d) -> (..., k)`` for ``config.policy_inputs``;
+        None when they see the observation as it is."""
+        return None
 
     def record_expert_demos(self, config: TrainConfig, episodes: int,
                             out: str | os.PathLike[str]) -> list[Demonstration]:

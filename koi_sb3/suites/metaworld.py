@@ -15,14 +15,15 @@ Example:
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
+import numpy as np
 
 from koi_sb3.demos import Demonstration, save_demos
-from koi_sb3.features import Featurizer, RelativeMetaWorldFeatures
+from koi_sb3.features import Featurizer, RelativeMetaWorldFeatures, relative_state
 from koi_sb3.metaworld_env import check_task, make_metaworld_env, record_expert_demo
 from koi_sb3.pixels import PixelObservation
 from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, Suite
@@ -56,6 +57,7 @@ class MetaWorldSuite(Suite):
     observation_modes = ("state", "pixels", "pixels+state")
     features = ("relative", "standardized", "raw")
     has_expert = True
+    policy_inputs = ("observation", "relative")
 
     def check_task(self, task: str) -> None:
         check_task(task)
@@ -80,6 +82,9 @@ class MetaWorldSuite(Suite):
         # Outside the action repeat: one frame is rendered per agent step, the one that is kept.
         return PixelObservation(env, stack=config.frame_stack, image_size=config.image_size,
                                 include_state=config.obs == "pixels+state")
+
+    def input_map(self, config: TrainConfig) -> Callable[[np.ndarray], np.ndarray] | None:
+        return relative_state if config.policy_inputs == "relative" else None
 
     def record_expert_demos(self, config: TrainConfig, episodes: int,
                             out: str | os.PathLike[str]) -> list[Demonstration]:
