@@ -208,12 +208,16 @@ def record_expert_demo(
     image_size: int = 84,
     camera: str = "corner2",
     action_repeat: int = 1,
+    full_length: bool = False,
 ) -> Demonstration | None:
     """Roll out Meta-World's scripted expert once; None if it does not succeed.
 
     Actions are clipped to the action space; with ``action_repeat`` k each agent action
     runs k simulator steps (record demos with the training env's repeat). The episode is cut ``success_margin``
-    steps after the first success (some experts drift away after success).
+    steps after the first success (some experts drift away after success). With ``full_length`` it runs all
+    ``max_steps`` (give the training episode's length) and is kept whole when the expert is still successful at
+    its last step, as the public code's demos are; an expert that has lost its success by then (door-open's
+    drifts away) is still cut at the first success plus ``success_margin``.
     Infos keep ``success``, ``grasp_success`` and ``near_object`` per step.
     """
     env = make_metaworld_env(task, seed, max_steps=max_steps, render=render, image_size=image_size,
@@ -228,7 +232,7 @@ def record_expert_demo(
     infos: dict[str, list[float]] = {"success": [], "grasp_success": [], "near_object": []}
     first_success: int | None = None
     for t in range(max_steps):
-        action = np.clip(policy.get_action(observation), low, high)
+        action = np.clip(policy.get_action(observation.copy()), low, high)  # some experts edit it in place
         observation, _, terminated, truncated, info = env.step(action)
         observations.append(observation)
         actions.append(action)
@@ -238,11 +242,16 @@ def record_expert_demo(
             infos[key].append(float(info.get(key, 0.0)))
         if first_success is None and info.get("success"):
             first_success = t
-        if (first_success is not None and t >= first_success + success_margin) or terminated or truncated:
+        cut = not full_length and first_success is not None and t >= first_success + success_margin
+        if cut or terminated or truncated:
             break
     env.close()
     if first_success is None:
         return None
+    if full_length and not infos["success"][-1]:  # drifted off its success: keep what the cut would have kept
+        keep = min(len(actions), first_success + success_margin + 1)
+        observations, actions, frames = observations[:keep + 1], actions[:keep], frames[:keep + 1]
+        infos = {key: values[:keep] for key, values in infos.items()}
     return Demonstration(
         observations=np.asarray(observations, dtype=np.float64),
         actions=np.asarray(actions, dtype=np.float64),

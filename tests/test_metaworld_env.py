@@ -59,3 +59,24 @@ def test_evaluation_envs_cycle_through_every_variation_in_the_same_order():
     assert sorted(first) == list(range(50))
     assert variations(make_task_env(config, evaluation=True), 50) == first  # every evaluation sees the same ones
     assert variations(make_task_env(config), 50) != first
+
+
+def test_full_length_demos_keep_the_episode_unless_the_expert_drifts_off_success():
+    held = record_expert_demo("button-press-topdown-v3", max_steps=150, render=False, action_repeat=2,
+                              full_length=True)
+    assert held is not None and held.num_steps == 150 and held.infos["success"][-1] == 1.0
+    assert held.observations.shape == (151, 39)
+    drifted = record_expert_demo("door-open-v3", max_steps=150, render=False, action_repeat=2, full_length=True)
+    cut = record_expert_demo("door-open-v3", max_steps=150, render=False, action_repeat=2)
+    assert drifted is not None and cut is not None
+    assert drifted.num_steps == cut.num_steps < 150 and np.array_equal(drifted.observations, cut.observations)
+    assert all(np.array_equal(drifted.infos[key], cut.infos[key]) for key in cut.infos)
+
+
+def test_expert_demos_store_the_observations_the_env_gave():
+    """door-open's scripted expert shifts the handle's x in the observation it is given by 5 cm; the demo must
+    keep what the env returned (replaying its actions gives the same states)."""
+    demo = record_expert_demo("door-open-v3", max_steps=150, render=False, action_repeat=2)
+    env = make_metaworld_env("door-open-v3", max_steps=150, action_repeat=2, task_variation=0)
+    replayed = [env.reset()[0]] + [env.step(action)[0] for action in demo.actions]
+    assert np.abs(np.asarray(replayed) - demo.observations).max() < 1e-3
