@@ -63,7 +63,7 @@ def error_by_distance(errors: np.ndarray, distances: np.ndarray) -> dict[str, An
 def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
     """Per policy: success rate, OT return, mean Q of the actions taken, mean MC return, share of actor actions."""
     config = load_run_config(run_dir)
-    demos = load_demos(run_dir / "demos.npz")
+    demos = load_demos(Path(config.demos) if config.demos else run_dir / "demos.npz")
     scale = json.loads((run_dir / "checkpoints" / "state.json").read_text())["reward_scale"]
     model = KOIDDPG.load(run_dir / model_file, device="cpu")
     reward = build_reward_env(config, demos, load_key_states(run_dir / "keystates.json", demos), reward_scale=scale)

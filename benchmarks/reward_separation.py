@@ -77,7 +77,7 @@ def rollouts(model: KOIDDPG, config: Any, episodes: int, noise: float, policy: s
 
 def separation(run_dir: Path, episodes: int, noise: float, policy: str) -> dict[str, Any]:
     config = load_run_config(run_dir)
-    demos = load_demos(run_dir / "demos.npz")
+    demos = load_demos(Path(config.demos) if config.demos else run_dir / "demos.npz")
     scale = json.loads((run_dir / "checkpoints" / "state.json").read_text())["reward_scale"]
     model = KOIDDPG.load(run_dir / "final_model.zip", device="cpu")
     episodes_ = rollouts(model, config, episodes, noise, policy, np.random.default_rng(config.seed))

@@ -17,10 +17,10 @@ from __future__ import annotations
 from typing import Any, Literal, get_args
 
 __all__ = [
-    "BC_LOSS_FORMS", "BC_WEIGHT_MODES", "FEATURES", "MARGINAL_PRESETS", "MOTION_SOURCES", "NETWORKS",
+    "BC_LOSS_FORMS", "BC_WEIGHT_MODES", "DEMO_LENGTHS", "FEATURES", "MARGINAL_PRESETS", "MOTION_SOURCES", "NETWORKS",
     "OBSERVATION_MODES", "PIXEL_REWARD_FEATURES", "POLICY_INPUTS", "PRECISIONS", "SEMANTIC_SOURCES", "BCLossForm",
-    "BCWeightMode", "Features", "MarginalPreset", "MotionSource", "NetShape", "ObservationMode", "PixelRewardFeatures",
-    "PolicyInputs", "Precision", "SemanticSourceName", "check_choice",
+    "BCWeightMode", "DemoLength", "Features", "MarginalPreset", "MotionSource", "NetShape", "ObservationMode",
+    "PixelRewardFeatures", "PolicyInputs", "Precision", "SemanticSourceName", "check_choice",
 ]
 
 BCWeightMode = Literal["qfilter", "constant", "linear", "off"]
@@ -32,6 +32,7 @@ SemanticSourceName = Literal["info", "manual", "uniform", "uvd", "vlm"]
 Features = Literal["relative", "standardized", "raw"]
 ObservationMode = Literal["state", "pixels", "pixels+state"]
 PolicyInputs = Literal["observation", "relative"]
+DemoLength = Literal["full", "cut"]
 PixelRewardFeatures = Literal["target-encoder", "random-encoder", "raw"]
 NetShape = Literal["sb3", "public-code"]
 ConservativeForm = Literal["cql", "cal-ql"]
@@ -45,6 +46,7 @@ SEMANTIC_SOURCES: tuple[SemanticSourceName, ...] = get_args(SemanticSourceName)
 FEATURES: tuple[Features, ...] = get_args(Features)
 OBSERVATION_MODES: tuple[ObservationMode, ...] = get_args(ObservationMode)
 POLICY_INPUTS: tuple[PolicyInputs, ...] = get_args(PolicyInputs)
+DEMO_LENGTHS: tuple[DemoLength, ...] = get_args(DemoLength)
 NETWORKS: tuple[NetShape, ...] = get_args(NetShape)
 CONSERVATIVE_FORMS: tuple[ConservativeForm, ...] = get_args(ConservativeForm)
 PIXEL_REWARD_FEATURES: tuple[PixelRewardFeatures, ...] = get_args(PixelRewardFeatures)

@@ -20,6 +20,7 @@ from koi_sb3.choices import (
     BC_LOSS_FORMS,
     BC_WEIGHT_MODES,
     CONSERVATIVE_FORMS,
+    DEMO_LENGTHS,
     FEATURES,
     MARGINAL_PRESETS,
     MOTION_SOURCES,
@@ -32,6 +33,7 @@ from koi_sb3.choices import (
     BCLossForm,
     BCWeightMode,
     ConservativeForm,
+    DemoLength,
     Features,
     MarginalPreset,
     MotionSource,
@@ -135,6 +137,10 @@ class TrainConfig:
     """Demo file (.npz); collected from the scripted expert into the run directory when None."""
     num_demos: int = 1
     """Demonstrations to collect when `demos` is None (the paper: 1)."""
+    demo_length: DemoLength = "cut"
+    """Recorded expert demos (Meta-World): cut (10 steps after the first success) | full (the whole training
+    episode, max_episode_steps, where the expert is still successful at its end, as the public code's; cut where it
+    has drifted off its success by then, as door-open's expert does)."""
     semantic: SemanticSourceName = "info"
     """Semantic key-state source for koi / koi-no-mcm: info | manual | uniform | uvd | vlm."""
     semantic_indices: tuple[int, ...] = ()
@@ -271,6 +277,7 @@ class TrainConfig:
         check_choice("conservative_form", self.conservative_form, CONSERVATIVE_FORMS)
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
+        check_choice("demo_length", self.demo_length, DEMO_LENGTHS)
         if self.policy_inputs != "observation" and self.obs != "state":
             raise ValueError(f"policy_inputs={self.policy_inputs} maps state observations; obs={self.obs} has "
                              "pixels: use policy_inputs=observation")

@@ -88,8 +88,10 @@ class MetaWorldSuite(Suite):
 
     def record_expert_demos(self, config: TrainConfig, episodes: int,
                             out: str | os.PathLike[str]) -> list[Demonstration]:
+        full = config.demo_length == "full"
         return collect_expert_demos(config.task, episodes, out, task_seed=config.task_seed,
-                                    action_repeat=config.action_repeat, image_size=config.image_size)
+                                    action_repeat=config.action_repeat, image_size=config.image_size,
+                                    full_length=full, **({"max_steps": config.max_episode_steps} if full else {}))
 
     def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
         return tuple(config.semantic_flags) or TASK_FLAGS.get(config.task, ("success",))
@@ -107,12 +109,15 @@ class MetaWorldSuite(Suite):
 
 def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], *, task_seed: int = 0,
                          max_steps: int = 500, success_margin: int = 10, render: bool = True,
-                         image_size: int = 84, max_failures: int = 5, action_repeat: int = 2) -> list[Demonstration]:
+                         image_size: int = 84, max_failures: int = 5, action_repeat: int = 2,
+                         full_length: bool = False) -> list[Demonstration]:
     """Record ``episodes`` successful scripted-expert demos and write them to ``out`` (.npz).
 
     Demo k is recorded on task variation k (of ``task_seed``'s 50); a variation where
     the expert fails within ``max_steps`` is skipped, and ``max_failures`` failures in a
-    row end the search. ``action_repeat`` must be the training env's. The file is written
+    row end the search. ``action_repeat`` must be the training env's; ``full_length`` (with
+    ``max_steps`` the training episode's length) keeps whole episodes where the expert is still
+    successful at the end (:func:`koi_sb3.metaworld_env.record_expert_demo`). The file is written
     once, atomically, at the end.
     """
     check_task(task)
@@ -123,7 +128,7 @@ def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], 
     for variation in range(50):
         demo = record_expert_demo(task, task_seed, task_variation=variation, max_steps=max_steps,
                                   success_margin=success_margin, render=render, image_size=image_size,
-                                  action_repeat=action_repeat)
+                                  action_repeat=action_repeat, full_length=full_length)
         failures = 0 if demo is not None else failures + 1
         if demo is not None:
             demos.append(demo)
