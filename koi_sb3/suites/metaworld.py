@@ -89,9 +89,11 @@ class MetaWorldSuite(Suite):
     def record_expert_demos(self, config: TrainConfig, episodes: int,
                             out: str | os.PathLike[str]) -> list[Demonstration]:
         full = config.demo_length == "full"
+        assert config.max_episode_steps is not None  # checked by `check`
         return collect_expert_demos(config.task, episodes, out, task_seed=config.task_seed,
+                                    max_steps=config.max_episode_steps if full else 500,
                                     action_repeat=config.action_repeat, image_size=config.image_size,
-                                    full_length=full, **({"max_steps": config.max_episode_steps} if full else {}))
+                                    full_length=full)
 
     def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
         return tuple(config.semantic_flags) or TASK_FLAGS.get(config.task, ("success",))
