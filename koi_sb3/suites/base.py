@@ -53,6 +53,7 @@ class Suite(abc.ABC):
         features: the ``TrainConfig.features`` values it supports (``relative`` is Meta-World's).
         has_expert: whether :meth:`record_expert_demos` can record demos (a run without ``demos`` needs it).
         policy_inputs: the ``TrainConfig.policy_inputs`` values it supports (:meth:`input_map`).
+        demo_lengths: the ``TrainConfig.demo_length`` values its expert records (``full`` is Meta-World's).
     """
 
     name: ClassVar[str]
@@ -61,6 +62,7 @@ class Suite(abc.ABC):
     features: ClassVar[tuple[str, ...]] = ("standardized", "raw")
     has_expert: ClassVar[bool] = False
     policy_inputs: ClassVar[tuple[str, ...]] = ("observation",)
+    demo_lengths: ClassVar[tuple[str, ...]] = ("cut",)
 
     @abc.abstractmethod
     def check_task(self, task: str) -> None:
@@ -81,6 +83,7 @@ class Suite(abc.ABC):
         check_choice(f"obs for suite {self.name}", config.obs, self.observation_modes)
         check_choice(f"features for suite {self.name}", config.features, self.features)
         check_choice(f"policy_inputs for suite {self.name}", config.policy_inputs, self.policy_inputs)
+        check_choice(f"demo_length for suite {self.name}", config.demo_length, self.demo_lengths)
 
     def input_map(self, config: TrainConfig) -> Callable[[np.ndarray], np.ndarray] | None:
         """What the actor and critic see of an observation ``(..., d) -> (..., k)`` for ``config.policy_inputs``;

@@ -58,6 +58,7 @@ class MetaWorldSuite(Suite):
     features = ("relative", "standardized", "raw")
     has_expert = True
     policy_inputs = ("observation", "relative")
+    demo_lengths = ("cut", "full")
 
     def check_task(self, task: str) -> None:
         check_task(task)
