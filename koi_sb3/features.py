@@ -104,8 +104,8 @@ def relative_state(observations: np.ndarray) -> np.ndarray:
     Hand minus object, object minus goal, the gripper and the object's quaternion: what the
     scripted experts act on, and nothing that moves with the task variation, so a policy cloned
     from one variation's demo meets the same inputs on the others. The previous frame's
-    positions (``[18:36]``) are left out: a policy that sees its last displacement can copy it
-    instead of acting on the state (docs/benchmarks.md measures both).
+    positions (``[18:36]``) are left out; whether the policy does better with the displacements
+    they give (what ``features=relative`` compares) is not settled: docs/benchmarks.md, session 11.
 
     Example:
         >>> obs = np.random.default_rng(0).normal(size=(5, 39))
@@ -120,4 +120,3 @@ def relative_state(observations: np.ndarray) -> np.ndarray:
         raise ValueError(f"relative Meta-World inputs need 39-value observations, got shape {obs.shape}")
     hand, gripper, obj, quaternion, goal = obs[..., 0:3], obs[..., 3:4], obs[..., 4:7], obs[..., 7:11], obs[..., 36:39]
     return np.concatenate([hand - obj, obj - goal, gripper, quaternion], axis=-1)
-
