@@ -233,9 +233,9 @@ def collect(
     max_steps: Annotated[int, typer.Option(help="Step limit of a Meta-World expert episode (cut at success + "
                                            "margin).")] = 500,
     success_margin: Annotated[int, typer.Option(help="Steps kept after the first success (Meta-World).")] = 10,
-    demo_length: Annotated[str, typer.Option(help="Meta-World: cut (at the first success + --success-margin) | full "
-                                             "(the whole training episode where the expert is still successful at "
-                                             "its end, the public code's; cut where it is not).")] = "cut",
+    demo_length: Annotated[str, typer.Option(help="Meta-World: full (the whole training episode where the expert "
+                                             "is still successful at its end, the public code's; cut where it is "
+                                             "not) | cut (at the first success + --success-margin).")] = "full",
     action_repeat: Annotated[int | None, typer.Option(help=HELP["action_repeat"] + " Use the training "
                                                       "protocol's. Default: the suite's (Meta-World's paper "
                                                       "protocol: 2; --env: 1).")] = None,
@@ -323,7 +323,7 @@ def _make_folder(out: Path) -> None:
 def _metaworld_demos(config: TrainConfig, episodes: int, path: Path, max_steps: int, success_margin: int) -> Any:
     from koi_sb3.suites.metaworld import collect_expert_demos
 
-    full = config.demo_length == "full"
+    full = config.demo_length in ("full", "auto")
     return collect_expert_demos(config.task, episodes, path, task_seed=config.task_seed,
                                 max_steps=config.max_episode_steps or max_steps if full else max_steps,
                                 success_margin=success_margin, action_repeat=config.action_repeat,

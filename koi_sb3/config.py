@@ -65,6 +65,8 @@ METHODS: dict[str, tuple[str | None, MotionSource]] = {
 # evaluate on the demo's own variation with no action repeat (this project's first setting:
 # one deterministic evaluation episode is all there is to see). "native": any other suite's env
 # as it comes (its own episode limit, no action repeat), z-scored OT features, 10 evaluation episodes.
+# Meta-World's "paper" protocol also takes the learner's defaults of session 11 (relative policy inputs,
+# full-length demos, the calibrated proposal margin); "fixed-variation" keeps the settings it was measured with.
 # "libero": the paper's LIBERO setting (a random one of the task's 50 initial states at every reset, 200-step
 # cap, no action repeat or frame stack, 128x128 images, 5 demos, exploration std 0.05, +5 reward per step of a
 # successful episode).
@@ -72,14 +74,15 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
               "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter"},
     "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "learning_starts": 1000,
-                        "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1, "bc_weight_mode": "linear"},
+                        "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1, "bc_weight_mode": "linear",
+                        "policy_inputs": "observation", "demo_length": "cut", "proposal_margin": 0.0},
     "native": {"task_variation": None, "action_repeat": 1, "max_episode_steps": None, "learning_starts": 1000,
                "bc_steps": 10_000, "eval_every": 5000, "eval_episodes": 10, "bc_weight_mode": "qfilter",
-               "features": "standardized"},
+               "features": "standardized", "proposal_margin": 0.0},
     "libero": {"task_variation": None, "action_repeat": 1, "max_episode_steps": 200, "learning_starts": 6000,
                "bc_steps": 50_000, "eval_every": 10_000, "eval_episodes": 50, "bc_weight_mode": "qfilter",
                "features": "standardized", "num_demos": 5, "exploration_std": 0.05, "success_bonus": 5.0,
-               "frame_stack": 1, "image_size": 128},
+               "frame_stack": 1, "image_size": 128, "proposal_margin": 0.0},
 }
 
 
@@ -100,11 +103,12 @@ class TrainConfig:
     obs: ObservationMode = "state"
     """Observation mode: state (the env's own observation vector) | pixels (the last frame_stack rendered frames,
     channel-first uint8) | pixels+state (a Dict of both; the suite says which it has)."""
-    policy_inputs: PolicyInputs = "observation"
+    policy_inputs: PolicyInputs = "auto"
     """What the actor and critic see of a state observation: observation (the env's vector as it is) | relative
     (Meta-World: hand minus object, object minus goal, the gripper and the object's orientation, 11 values that do
-    not move with the task variation: koi_sb3.features.relative_state). The OT reward and the key states still
-    come from the full observation."""
+    not move with the task variation: koi_sb3.features.relative_state) | auto (the suite's choice: relative for
+    Meta-World state runs, observation elsewhere). The OT reward and the key states still come from the full
+    observation."""
     frame_stack: int = 3
     """Frames per pixel observation (the paper's 3)."""
     image_size: int = 84
@@ -137,10 +141,11 @@ class TrainConfig:
     """Demo file (.npz); collected from the scripted expert into the run directory when None."""
     num_demos: int = 1
     """Demonstrations to collect when `demos` is None (the paper: 1)."""
-    demo_length: DemoLength = "cut"
-    """Recorded expert demos (Meta-World): cut (10 steps after the first success) | full (the whole training
-    episode, max_episode_steps, where the expert is still successful at its end, as the public code's; cut where it
-    has drifted off its success by then, as door-open's expert does)."""
+    demo_length: DemoLength = "auto"
+    """Recorded expert demos: cut (Meta-World: 10 steps after the first success) | full (Meta-World: the whole
+    training episode, max_episode_steps, where the expert is still successful at its end, as the public code's; cut
+    where it has drifted off its success by then, as door-open's expert does) | auto (the suite's choice: full for
+    Meta-World, the suite's own recording elsewhere)."""
     semantic: SemanticSourceName = "info"
     """Semantic key-state source for koi / koi-no-mcm: info | manual | uniform | uvd | vlm."""
     semantic_indices: tuple[int, ...] = ()
@@ -220,10 +225,11 @@ class TrainConfig:
     bc_proposals: bool = True
     """Act, evaluate and bootstrap with whichever of pi(s) and the frozen BC policy's action the critic rates
     higher (IBRL; not in the public code: docs/benchmarks.md has the measured reason)."""
-    proposal_margin: float | Literal["calibrated"] = 0.0
-    """How far Q(s, pi(s)) must exceed Q(s, pi_bc(s)) before the actor's proposal acts (bc_proposals): a number,
-    or calibrated (the critic's measured excess overestimation of the actor's executed choices over BC's, on the
-    last proposal_margin_episodes episodes; not in IBRL or the public code)."""
+    proposal_margin: float | Literal["calibrated"] = "calibrated"
+    """How far Q(s, pi(s)) must exceed Q(s, pi_bc(s)) before the actor's proposal acts (bc_proposals): a number
+    (0: IBRL's rule), or calibrated (the critic's measured excess overestimation of the actor's executed choices
+    over BC's, on the last proposal_margin_episodes episodes; not in IBRL or the public code; the Meta-World
+    default since session 11, 0 in the other presets, where it was not measured)."""
     proposal_margin_episodes: int = 20
     """Episodes in the calibrated margin's window (1-20)."""
     margin_probe_every: int = 4
@@ -278,7 +284,7 @@ class TrainConfig:
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
         check_choice("demo_length", self.demo_length, DEMO_LENGTHS)
-        if self.policy_inputs != "observation" and self.obs != "state":
+        if self.policy_inputs == "relative" and self.obs != "state":
             raise ValueError(f"policy_inputs={self.policy_inputs} maps state observations; obs={self.obs} has "
                              "pixels: use policy_inputs=observation")
         check_choice("pixel_reward_features", self.pixel_reward_features, PIXEL_REWARD_FEATURES)
@@ -346,7 +352,8 @@ def config_from_json(data: dict[str, Any]) -> TrainConfig:
         values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation",
                   **values}
     # Written before these fields existed: the code then had the defaults of the time.
-    values = {"bc_proposals": False, "features": "standardized", **values}
+    values = {"bc_proposals": False, "features": "standardized", "proposal_margin": 0.0,
+              "policy_inputs": "observation", "demo_length": "cut", **values}
     return TrainConfig(**values)
 
 

@@ -113,6 +113,27 @@ def test_configs_from_before_protocols_keep_their_setting():
     resumed = config_from_json(before)
     assert (resumed.bc_proposals, resumed.features, resumed.precision) == (False, "standardized", "fp32")
     assert TrainConfig().bc_proposals and TrainConfig().features == "relative"
+    # One from before session 11's defaults (relative policy inputs, full demos, the calibrated margin) too.
+    before = {key: value for key, value in TrainConfig().to_json().items()
+              if key not in ("policy_inputs", "demo_length", "proposal_margin")}
+    resumed = config_from_json(before)
+    assert (resumed.policy_inputs, resumed.demo_length, resumed.proposal_margin) == ("observation", "cut", 0.0)
+
+
+def test_session_11_defaults_apply_to_meta_world_state_runs_only():
+    from koi_sb3.config import config_for_protocol
+    from koi_sb3.pipeline import learner_inputs
+    from koi_sb3.suites import get_suite
+
+    paper = config_for_protocol("paper", task="drawer-open-v3")
+    assert (paper.proposal_margin, learner_inputs(paper)(np.zeros(39)).shape) == ("calibrated", (11,))
+    pixels = config_for_protocol("paper", task="drawer-open-v3", obs="pixels")
+    assert get_suite("metaworld").input_map(pixels) is None  # auto: relative only for state vectors
+    fixed = config_for_protocol("fixed-variation", task="drawer-open-v3")
+    assert (fixed.policy_inputs, fixed.demo_length, fixed.proposal_margin) == ("observation", "cut", 0.0)
+    native = config_for_protocol("native", suite="gymnasium", task="Pendulum-v1")
+    get_suite("gymnasium").check(native)  # auto is every suite's own choice
+    assert native.proposal_margin == 0.0 and learner_inputs(native)(np.zeros(3)).shape == (3,)
 
 
 def test_keystates_command(demo_file):

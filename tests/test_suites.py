@@ -79,9 +79,9 @@ def test_the_suite_refuses_what_it_cannot_do():
         suite.check(TrainConfig(suite="gymnasium", task="Pendulum-v1"))
     with pytest.raises(ValueError, match="unknown policy_inputs for suite gymnasium 'relative'"):
         suite.check(gym_config("Pendulum-v1", policy_inputs="relative"))
-    with pytest.raises(ValueError, match="unknown demo_length for suite gymnasium 'full'; choose one of cut"):
+    with pytest.raises(ValueError, match="unknown demo_length for suite gymnasium 'full'; choose one of auto, cut"):
         suite.check(gym_config("Pendulum-v1", demo_length="full"))
-    with pytest.raises(ValueError, match="unknown policy_inputs 'absolute'; choose one of observation, relative"):
+    with pytest.raises(ValueError, match="unknown policy_inputs 'absolute'; choose one of auto, observation, relative"):
         TrainConfig(policy_inputs="absolute")
     with pytest.raises(ValueError, match="suite metaworld needs `max_episode_steps`"):
         get_suite("metaworld").check(TrainConfig(max_episode_steps=None))

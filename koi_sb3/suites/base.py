@@ -53,7 +53,8 @@ class Suite(abc.ABC):
         features: the ``TrainConfig.features`` values it supports (``relative`` is Meta-World's).
         has_expert: whether :meth:`record_expert_demos` can record demos (a run without ``demos`` needs it).
         policy_inputs: the ``TrainConfig.policy_inputs`` values it supports (:meth:`input_map`).
-        demo_lengths: the ``TrainConfig.demo_length`` values its expert records (``full`` is Meta-World's).
+        demo_lengths: the ``TrainConfig.demo_length`` values its expert records (``full`` is Meta-World's;
+            ``auto`` is the suite's own choice).
     """
 
     name: ClassVar[str]
@@ -61,8 +62,8 @@ class Suite(abc.ABC):
     observation_modes: ClassVar[tuple[str, ...]] = ("state",)
     features: ClassVar[tuple[str, ...]] = ("standardized", "raw")
     has_expert: ClassVar[bool] = False
-    policy_inputs: ClassVar[tuple[str, ...]] = ("observation",)
-    demo_lengths: ClassVar[tuple[str, ...]] = ("cut",)
+    policy_inputs: ClassVar[tuple[str, ...]] = ("auto", "observation")
+    demo_lengths: ClassVar[tuple[str, ...]] = ("auto", "cut")
 
     @abc.abstractmethod
     def check_task(self, task: str) -> None:

@@ -57,8 +57,8 @@ class MetaWorldSuite(Suite):
     observation_modes = ("state", "pixels", "pixels+state")
     features = ("relative", "standardized", "raw")
     has_expert = True
-    policy_inputs = ("observation", "relative")
-    demo_lengths = ("cut", "full")
+    policy_inputs = ("auto", "observation", "relative")
+    demo_lengths = ("auto", "cut", "full")
 
     def check_task(self, task: str) -> None:
         check_task(task)
@@ -85,11 +85,12 @@ class MetaWorldSuite(Suite):
                                 include_state=config.obs == "pixels+state")
 
     def input_map(self, config: TrainConfig) -> Callable[[np.ndarray], np.ndarray] | None:
-        return relative_state if config.policy_inputs == "relative" else None
+        relative = config.policy_inputs == "relative" or (config.policy_inputs == "auto" and config.obs == "state")
+        return relative_state if relative else None
 
     def record_expert_demos(self, config: TrainConfig, episodes: int,
                             out: str | os.PathLike[str]) -> list[Demonstration]:
-        full = config.demo_length == "full"
+        full = config.demo_length in ("full", "auto")
         assert config.max_episode_steps is not None  # checked by `check`
         return collect_expert_demos(config.task, episodes, out, task_seed=config.task_seed,
                                     max_steps=config.max_episode_steps if full else 500,
