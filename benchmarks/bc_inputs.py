@@ -1,7 +1,8 @@
 """What BC from one demo needs to see to work on other task variations: policy inputs compared.
 
 For each task, seed and input map, BC-pretrains `KOIDDPG`'s actor on one scripted-expert demo
-(recorded on variation 0, the paper protocol) with the library's own `pretrain_bc`, then
+(recorded on variation 0, the paper protocol; cut at success + 10 unless --demo-length full) with
+the library's own `pretrain_bc`, then
 evaluates it on all 50 variations (the paper protocol's evaluation env). The input maps:
 
 - ``observation``: the 39 Meta-World values (``policy_inputs=observation``);
@@ -60,7 +61,9 @@ def mapped(env: gym.Env[Any, Any], transform: Callable[[np.ndarray], np.ndarray]
 
 def bc_success(task: str, seed: int, inputs: str, bc_steps: int, episodes: int, demo_file: Path) -> float:
     """Success of the BC policy on ``episodes`` evaluation variations, trained on the demo in ``demo_file``."""
-    config = config_for_protocol("paper", task=task, seed=seed, method="bc", bc_steps=bc_steps, torch_threads=1)
+    # policy_inputs=observation: the maps above are applied here, not by the pipeline.
+    config = config_for_protocol("paper", task=task, seed=seed, method="bc", bc_steps=bc_steps, torch_threads=1,
+                                 policy_inputs="observation")
     transform = INPUTS[inputs]
     demos = [replace(d, observations=transform(d.observations)) for d in load_demos(demo_file)]
     model = build_model(config, mapped(make_task_env(config), transform), demos)
@@ -75,6 +78,8 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--bc-steps", type=int, default=20_000)
     parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--demo-length", default="cut", choices=["cut", "full"],
+                        help="the recorded demo (cut: what docs/results/s11_bc_inputs*.json used)")
     parser.add_argument("--name", default="bc_inputs")
     args = parser.parse_args()
     th.set_num_threads(1)
@@ -83,7 +88,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         for task in args.tasks:
             demo_file = Path(folder) / f"{task}.npz"
-            collect_demos(config_for_protocol("paper", task=task), demo_file)
+            collect_demos(config_for_protocol("paper", task=task, demo_length=args.demo_length), demo_file)
             for inputs in args.inputs:
                 for seed in args.seeds:
                     success = bc_success(task, seed, inputs, args.bc_steps, args.episodes, demo_file)
