@@ -143,8 +143,9 @@ class TrainConfig:
     """Demonstrations to collect when `demos` is None (the paper: 1)."""
     demo_length: DemoLength = "auto"
     """Recorded expert demos: cut (Meta-World: 10 steps after the first success) | full (Meta-World: the whole
-    training episode, max_episode_steps, where the expert is still successful at its end, as the public code's; cut
-    where it has drifted off its success by then, as door-open's expert does) | auto (the suite's choice: full for
+    training episode, max_episode_steps, where the expert is still successful at its end, as the public code's; where
+    it has drifted off its success by then, as door-open's expert does, the expert held still from 5 steps after its
+    first success to the end) | auto (the suite's choice: full for
     Meta-World, the suite's own recording elsewhere)."""
     semantic: SemanticSourceName = "info"
     """Semantic key-state source for koi / koi-no-mcm: info | manual | uniform | uvd | vlm."""

@@ -209,6 +209,7 @@ def record_expert_demo(
     camera: str = "corner2",
     action_repeat: int = 1,
     full_length: bool = False,
+    hold_after: int = 5,
 ) -> Demonstration | None:
     """Roll out Meta-World's scripted expert once; None if it does not succeed.
 
@@ -216,23 +217,43 @@ def record_expert_demo(
     runs k simulator steps (record demos with the training env's repeat). The episode is cut ``success_margin``
     steps after the first success (some experts drift away after success). With ``full_length`` it runs all
     ``max_steps`` (give the training episode's length) and is kept whole when the expert is still successful at
-    its last step, as the public code's demos are; an expert that has lost its success by then (door-open's
-    drifts away) is still cut at the first success plus ``success_margin``.
+    its last step, as the public code's demos are. An expert that has lost its success by then (door-open's
+    pulls the door past its goal) is run again and held still from ``hold_after`` steps after its first success
+    (zero motion, its gripper command kept), so the demo shows the success held to the last step; where even
+    that ends unsuccessful the demo is cut at the first success plus ``success_margin``.
     Infos keep ``success``, ``grasp_success`` and ``near_object`` per step.
     """
     env = make_metaworld_env(task, seed, max_steps=max_steps, render=render, image_size=image_size,
                              camera=camera, task_variation=task_variation, action_repeat=action_repeat)
-    policy_class: Any = import_metaworld().policies.ENV_POLICY_MAP[task]
-    policy = policy_class()
+    policy = import_metaworld().policies.ENV_POLICY_MAP[task]()
+    stop_after = None if full_length else success_margin
+    episode = _expert_episode(env, policy, max_steps, render, stop_after=stop_after)
+    if full_length and episode is not None and not episode.infos["success"][-1]:
+        held = _expert_episode(env, policy, max_steps, render, hold_after=hold_after)
+        if held is not None and held.infos["success"][-1]:
+            episode = held
+        else:  # keep what the cut would have kept
+            episode = _first_steps(episode, int(np.argmax(episode.infos["success"])) + success_margin + 1)
+    env.close()
+    return episode
+
+
+def _expert_episode(env: gym.Env[Any, Any], policy: Any, max_steps: int, render: bool, *,
+                    stop_after: int | None = None, hold_after: int | None = None) -> Demonstration | None:
+    """One expert episode from ``env.reset()``: stopped ``stop_after`` steps after the first success, or held
+    still from ``hold_after`` steps after it; None without a success."""
     action_space = env.action_space
     assert isinstance(action_space, gym.spaces.Box)
     low, high = action_space.low, action_space.high
     observation, _ = env.reset()
-    observations, actions, frames = [observation], [], [env.render()] if render else []
+    observations, frames = [observation], [env.render()] if render else []
+    actions: list[np.ndarray] = []
     infos: dict[str, list[float]] = {"success": [], "grasp_success": [], "near_object": []}
     first_success: int | None = None
     for t in range(max_steps):
         action = np.clip(policy.get_action(observation.copy()), low, high)  # some experts edit it in place
+        if hold_after is not None and first_success is not None and t > first_success + hold_after:
+            action = np.r_[np.zeros(len(action) - 1), actions[-1][-1]]  # still, the gripper as it was
         observation, _, terminated, truncated, info = env.step(action)
         observations.append(observation)
         actions.append(action)
@@ -242,19 +263,24 @@ def record_expert_demo(
             infos[key].append(float(info.get(key, 0.0)))
         if first_success is None and info.get("success"):
             first_success = t
-        cut = not full_length and first_success is not None and t >= first_success + success_margin
-        if cut or terminated or truncated:
+        if (stop_after is not None and first_success is not None and t >= first_success + stop_after) \
+                or terminated or truncated:
             break
-    env.close()
     if first_success is None:
         return None
-    if full_length and not infos["success"][-1]:  # drifted off its success: keep what the cut would have kept
-        keep = min(len(actions), first_success + success_margin + 1)
-        observations, actions, frames = observations[:keep + 1], actions[:keep], frames[:keep + 1]
-        infos = {key: values[:keep] for key, values in infos.items()}
     return Demonstration(
         observations=np.asarray(observations, dtype=np.float64),
         actions=np.asarray(actions, dtype=np.float64),
         frames=np.asarray(frames, dtype=np.uint8) if render else None,
         infos={key: np.asarray(values) for key, values in infos.items()},
+    )
+
+
+def _first_steps(demo: Demonstration, steps: int) -> Demonstration:
+    """The first ``steps`` actions of ``demo`` (and the observations and frames around them)."""
+    steps = min(steps, demo.num_steps)
+    return Demonstration(
+        observations=demo.observations[:steps + 1], actions=demo.actions[:steps],
+        frames=None if demo.frames is None else demo.frames[:steps + 1],
+        infos={key: values[:steps] for key, values in demo.infos.items()},
     )

@@ -61,16 +61,23 @@ def test_evaluation_envs_cycle_through_every_variation_in_the_same_order():
     assert variations(make_task_env(config), 50) != first
 
 
-def test_full_length_demos_keep_the_episode_unless_the_expert_drifts_off_success():
-    held = record_expert_demo("button-press-topdown-v3", max_steps=150, render=False, action_repeat=2,
+def test_full_length_demos_keep_the_episode_or_hold_the_success_where_the_expert_drifts_off():
+    kept = record_expert_demo("button-press-topdown-v3", max_steps=150, render=False, action_repeat=2,
                               full_length=True)
-    assert held is not None and held.num_steps == 150 and held.infos["success"][-1] == 1.0
-    assert held.observations.shape == (151, 39)
-    drifted = record_expert_demo("door-open-v3", max_steps=150, render=False, action_repeat=2, full_length=True)
+    assert kept is not None and kept.num_steps == 150 and kept.infos["success"][-1] == 1.0
+    assert kept.observations.shape == (151, 39)
+    held = record_expert_demo("door-open-v3", max_steps=150, render=False, action_repeat=2, full_length=True)
     cut = record_expert_demo("door-open-v3", max_steps=150, render=False, action_repeat=2)
-    assert drifted is not None and cut is not None
-    assert drifted.num_steps == cut.num_steps < 150 and np.array_equal(drifted.observations, cut.observations)
-    assert all(np.array_equal(drifted.infos[key], cut.infos[key]) for key in cut.infos)
+    assert held is not None and cut is not None and cut.num_steps < 150
+    assert held.num_steps == 150 and held.infos["success"][-1] == 1.0  # the expert alone pulls the door past
+    first = int(np.argmax(held.infos["success"]))
+    assert first == int(np.argmax(cut.infos["success"]))
+    assert np.array_equal(held.observations[:first + 7], cut.observations[:first + 7])  # the expert's own steps
+    still = held.actions[first + 6:]
+    assert np.all(still[:, :3] == 0) and np.all(still[:, 3] == held.actions[first + 5, 3])
+    env = make_metaworld_env("door-open-v3", max_steps=150, action_repeat=2, task_variation=0)
+    replayed = [env.reset()[0]] + [env.step(action)[0] for action in held.actions]
+    assert np.abs(np.asarray(replayed) - held.observations).max() < 1e-3
 
 
 def test_expert_demos_store_the_observations_the_env_gave():
