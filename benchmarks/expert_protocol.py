@@ -6,8 +6,9 @@ For each paper task: the demo `koi-sb3 train --protocol paper` records (variatio
 action repeat 2, cut 10 agent steps after the first success), and the expert run
 full-length (150 agent steps) on random task variations, as the public code's demos
 are: how often it succeeds at some step, and how often it is still successful at the
-last step (the success measure of evaluation). An expert that drifts after success
-would teach the drift. Then, on random variations, whether the OT reward prefers the
+last step (the success measure of evaluation), and the same held still from 5 steps after
+its first success (what `demo_length=full` records where the expert drifts off). An expert
+that drifts after success would teach the drift. Then, on random variations, whether the OT reward prefers the
 expert doing the task to the demo's actions replayed open-loop (the demo's own path,
 which fails elsewhere), with standardised or relative features.
 Writes docs/results/expert_protocol.json and prints a table.
@@ -45,6 +46,17 @@ def expert_episodes(task: str, episodes: int, seed: int) -> dict[str, float]:
         ever.append(succeeded)
         last.append(bool(info["is_success"]))
     return {"success_at_some_step": float(np.mean(ever)), "success_at_last_step": float(np.mean(last))}
+
+
+def held_expert_episodes(task: str, episodes: int, seed: int, hold_after: int = 5) -> dict[str, float]:
+    """Success at the last step of the expert held still from ``hold_after`` steps after its first success
+    (what ``demo_length=full`` records where the expert drifts off), on the same variations."""
+    from koi_sb3.metaworld_env import import_metaworld, make_metaworld_env, run_expert_episode
+
+    env = make_metaworld_env(task, max_steps=150, task_variation=None, action_repeat=2, variation_seed=seed)
+    expert: Any = import_metaworld().policies.ENV_POLICY_MAP[task]()
+    held = [run_expert_episode(env, expert, 150, render=False, hold_after=hold_after) for _ in range(episodes)]
+    return {"success_at_last_step_held": float(np.mean([h is not None and h.infos["success"][-1] for h in held]))}
 
 
 def reward_preference(task: str, episodes: int, seed: int) -> dict[str, float]:
@@ -104,6 +116,7 @@ def main() -> None:
         first = int(np.argmax(demo.infos["success"]))
         results.append({"task": task, "demo_steps": demo.num_steps, "first_success_step": first,
                         **expert_episodes(task, args.episodes, args.seed),
+                        **held_expert_episodes(task, args.episodes, args.seed),
                         **reward_preference(task, args.preference_episodes, args.seed)})
     payload = {"command": "python benchmarks/expert_protocol.py", "machine": f"{platform.machine()}, "
                f"{os.cpu_count()} cores", "date": time.strftime("%Y-%m-%d"), "episodes": args.episodes,
@@ -111,10 +124,12 @@ def main() -> None:
     out = REPO / "docs" / "results" / "expert_protocol.json"
     out.write_text(json.dumps(payload, indent=1) + "\n")
     print(f"{'task':26s} demo steps  first success  success at some step  at the last step  "
+          f"held still after success: at the last step  "
           f"OT prefers the expert to the replayed demo: standardized, relative")
     for r in results:
         print(f"{r['task']:26s} {r['demo_steps']:10d}  {r['first_success_step']:13d}  "
               f"{r['success_at_some_step']:20.2f}  {r['success_at_last_step']:16.2f}  "
+              f"{r['success_at_last_step_held']:41.2f}  "
               f"{r['expert_preferred_standardized']:.2f}, {r['expert_preferred_relative']:.2f}")
     print(f"wrote {out}")
 

@@ -227,9 +227,9 @@ def record_expert_demo(
                              camera=camera, task_variation=task_variation, action_repeat=action_repeat)
     policy = import_metaworld().policies.ENV_POLICY_MAP[task]()
     stop_after = None if full_length else success_margin
-    episode = _expert_episode(env, policy, max_steps, render, stop_after=stop_after)
+    episode = run_expert_episode(env, policy, max_steps, render, stop_after=stop_after)
     if full_length and episode is not None and not episode.infos["success"][-1]:
-        held = _expert_episode(env, policy, max_steps, render, hold_after=hold_after)
+        held = run_expert_episode(env, policy, max_steps, render, hold_after=hold_after)
         if held is not None and held.infos["success"][-1]:
             episode = held
         else:  # keep what the cut would have kept
@@ -238,10 +238,19 @@ def record_expert_demo(
     return episode
 
 
-def _expert_episode(env: gym.Env[Any, Any], policy: Any, max_steps: int, render: bool, *,
+def run_expert_episode(env: gym.Env[Any, Any], policy: Any, max_steps: int, render: bool, *,
                     stop_after: int | None = None, hold_after: int | None = None) -> Demonstration | None:
-    """One expert episode from ``env.reset()``: stopped ``stop_after`` steps after the first success, or held
-    still from ``hold_after`` steps after it; None without a success."""
+    """One episode of the scripted ``policy`` from ``env.reset()``: stopped ``stop_after`` steps after its first
+    success, or held still from ``hold_after`` steps after it (zero motion, the gripper command kept); None
+    without a success.
+
+    Example:
+        >>> env = make_metaworld_env("door-open-v3", max_steps=150, action_repeat=2, task_variation=0)
+        >>> policy = import_metaworld().policies.ENV_POLICY_MAP["door-open-v3"]()
+        >>> held = run_expert_episode(env, policy, 150, render=False, hold_after=5)
+        >>> held.num_steps, bool(held.infos["success"][-1])
+        (150, True)
+    """
     action_space = env.action_space
     assert isinstance(action_space, gym.spaces.Box)
     low, high = action_space.low, action_space.high
