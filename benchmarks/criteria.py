@@ -41,9 +41,11 @@ def main() -> None:
     args = parser.parse_args()
     records = [row for name in args.results for row in json.loads(results_path(name).read_text())["results"]]
     labels = sorted({row["method"] for row in records})
-    for label in (args.koi, args.rot):
-        if label not in labels:
-            raise SystemExit(f"no run labelled {label!r} in the results given; their labels: {', '.join(labels)}")
+    if args.koi not in labels:
+        raise SystemExit(f"no run labelled {args.koi!r} in the results given; their labels: {', '.join(labels)}")
+    if args.rot not in labels:  # the other criteria can still be judged
+        print(f"note: no run labelled {args.rot!r} in the results given (their labels: {', '.join(labels)}); "
+              "the ahead-of-ROT row is left unjudged", file=sys.stderr)
     verdicts = judge_criteria(records, args.koi, args.rot, tasks=args.tasks, pool=args.pool)
     print(criteria_table(verdicts))
     met = {name: sum(bool(getattr(v, name)) for v in verdicts)
