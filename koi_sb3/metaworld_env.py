@@ -239,7 +239,7 @@ def record_expert_demo(
 
 
 def run_expert_episode(env: gym.Env[Any, Any], policy: Any, max_steps: int, render: bool, *,
-                    stop_after: int | None = None, hold_after: int | None = None) -> Demonstration | None:
+                       stop_after: int | None = None, hold_after: int | None = None) -> Demonstration | None:
     """One episode of the scripted ``policy`` from ``env.reset()``: stopped ``stop_after`` steps after its first
     success, or held still from ``hold_after`` steps after it (zero motion, the gripper command kept); None
     without a success.
