@@ -42,6 +42,16 @@ errors = Console(stderr=True, soft_wrap=True)  # one unbroken line per error
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def print_table(table: Table) -> None:
+    """Print ``table`` on stdout; off a terminal (a pipe, a log file) at its natural width, since rich would
+    squeeze it into 80 columns and cut every cell of a wide table to a character or two."""
+    if console.is_terminal:
+        console.print(table)
+        return
+    natural = console.measure(table, options=console.options.update(max_width=10_000)).maximum
+    Console(width=max(console.width, natural)).print(table)  # print(width=) is capped at the console's width
+
+
 def field_help() -> dict[str, str]:
     """The docstring under each TrainConfig field (the CLI's help text)."""
     tree = ast.parse(inspect.getsource(config_module))
@@ -416,7 +426,7 @@ def keystates(
         suffix = "" if len(demos) == 1 else f".{k}"
         plot_key_states(d, key, f"{stem}.keystates{suffix}.png", f"{stem}.marginal{suffix}.png")
         table.add_row(str(k), str(d.num_states), str(list(key.semantic)), str(list(key.motion)))
-    console.print(table)
+    print_table(table)
     console.print(f"saved [bold]{escape(str(json_path))}[/bold], contact sheet {escape(str(stem))}.keystates.png, "
                   f"marginal {escape(str(stem))}.marginal.png")
 
@@ -570,7 +580,7 @@ def evaluate(
     result = evaluate_success(agent, environment, episodes)
     table = Table("task", "episodes", "success rate", "mean return")
     table.add_row(escape(config.task), str(episodes), f"{result.success_rate:.0%}", f"{result.mean_return:.1f}")
-    console.print(table)
+    print_table(table)
     if save_rollout is not None:
         episode, _, _ = record_rollout(agent, environment)
         save_demos(save_rollout, [episode])
@@ -601,7 +611,7 @@ def plot(
         last = [r for r in rows if (r["task"], r["method"]) == key][-1]
         table.add_row(escape(key[0]), key[1], str(last["seeds"]), str(last["step"]),
                       f"{last['mean']:.2f} +- {last['std']:.2f}")
-    console.print(table)
+    print_table(table)
     console.print(f"wrote [bold]{escape(str(out))}[/bold] and {escape(str(out.with_suffix('.csv')))}")
 
 
@@ -630,7 +640,7 @@ def diagnose(
             index = int(np.searchsorted(at, step, side="right")) - 1
             cells.append("" if index < 0 else f"{values[index]:.3f}")
         table.add_row(str(int(step)), *cells)
-    console.print(table)
+    print_table(table)
     console.print(f"wrote [bold]{escape(str(out))}[/bold]")
 
 
@@ -675,7 +685,7 @@ def reward(
     table = Table("marginal", "summed reward", "total cost")
     for name, result in results.items():
         table.add_row(name, f"{result.rewards.sum():.4f}", f"{result.total_cost:.4f}")
-    console.print(table)
+    print_table(table)
     console.print(f"wrote [bold]{escape(str(out))}[/bold]")
 
 
@@ -705,7 +715,7 @@ def sweep(
         table = Table("setting", "run directory", "status")
         for run, status in zip(runs, statuses, strict=True):
             table.add_row(escape(f"{run.config.task} {run.label}"), escape(str(run.run_dir)), status)
-        console.print(table)
+        print_table(table)
         counts = {status: statuses.count(status) for status in ("new", "partial", "failed", "done")}
         console.print(f"{len(runs)} runs: " + ", ".join(f"{n} {status}" for status, n in counts.items())
                       + f"; a sweep would start {len(runs) - counts['done']}")
@@ -753,7 +763,7 @@ def print_summary(records: list[dict[str, Any]]) -> None:
                       f"{record['mean_success']['mean']:.2f}±{record['mean_success']['std']:.2f}",
                       format_steps(record["steps_to_50"]), format_steps(record["steps_to_80"]),
                       ", ".join(bc), ", ".join(drops))
-    console.print(table)
+    print_table(table)
 
 
 if __name__ == "__main__":

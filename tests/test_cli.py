@@ -169,6 +169,9 @@ def test_train_evaluate_reward_plot(demo_file, tmp_path):
     assert result.exit_code == 0 and (tmp_path / "curves.csv").exists()
     result = invoke("diagnose", run, "--out", tmp_path / "diag[koi].png")  # brackets are not rich markup
     assert result.exit_code == 0 and "diag[koi].png" in result.output and (tmp_path / "diag[koi].png").exists()
+    header = next(line for line in result.output.splitlines() if "env step" in line)
+    for name in ("q_data", "mc_return", "q_policy", "frac_policy_preferred"):  # whole, though not a tty
+        assert name in header, header
     result = invoke("diagnose", tmp_path)
     assert result.exit_code == 2 and "is not a run directory" in result.output
 
