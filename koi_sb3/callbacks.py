@@ -53,14 +53,15 @@ class PeriodicEvaluation(AtMultiplesOf):
 
 
 class Checkpointer(AtMultiplesOf):
-    """Saves model, replay buffer and reward scale every ``every`` steps (atomically)."""
+    """Saves model, replay buffer and reward scale every ``every`` steps (atomically); with ``keep``, each
+    model also stays as checkpoints/step_N.zip."""
 
-    def __init__(self, run_dir: Path, every: int) -> None:
+    def __init__(self, run_dir: Path, every: int, keep: bool = False) -> None:
         super().__init__(every)
-        self.run_dir = run_dir
+        self.run_dir, self.keep = run_dir, keep
 
     def fire(self) -> None:
-        save_checkpoint(self.model, self.run_dir)
+        save_checkpoint(self.model, self.run_dir, keep=self.keep)
 
 
 class ProgressCallback(BaseCallback):

@@ -272,6 +272,9 @@ class TrainConfig:
     """Env steps between checkpoints."""
     keep_replay_buffer: bool = False
     """Keep checkpoints/latest_replay_buffer.pkl once the run has finished (it is deleted otherwise)."""
+    keep_checkpoints: bool = False
+    """Also keep every checkpoint's model as checkpoints/step_N.zip (no replay buffer; about 4 MB each with the
+    256x256 networks), so the run can be probed afterwards where it dipped (benchmarks/critic_probe.py --model)."""
 
     def __post_init__(self) -> None:
         check_choice("method", self.method, tuple(METHODS))

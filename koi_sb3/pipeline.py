@@ -313,7 +313,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
 
         callbacks: list[BaseCallback] = [
             PeriodicEvaluation(eval_env, config.eval_every, config.eval_episodes, evaluations, on_result),
-            Checkpointer(run_dir, config.checkpoint_every)]
+            Checkpointer(run_dir, config.checkpoint_every, keep=config.keep_checkpoints)]
         if progress is not None:
             progress.start(config.steps, model.num_timesteps)
             callbacks.append(ProgressCallback(progress))

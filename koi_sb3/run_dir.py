@@ -10,7 +10,7 @@ half-written one. Layout::
     logs/from_step_N/      SB3 logger output (progress.csv; TensorBoard when installed),
                            one folder per segment of a resumed run
     checkpoints/           latest.zip, state.json; latest_replay_buffer.pkl until the run
-                           finishes (kept with keep_replay_buffer)
+                           finishes (kept with keep_replay_buffer); step_N.zip (keep_checkpoints)
     final_model.zip        the trained KOIDDPG
     learning_curve.png     success rate against env steps (the BC level dotted)
     diagnostics.png        critic against returns, lam, demo MSE (see docs/training.md)
@@ -38,8 +38,9 @@ from typing import Any
 from koi_sb3._files import atomic_path, atomic_write_text
 from koi_sb3.config import TrainConfig, config_from_json, dumps
 
-__all__ = ["CHECKPOINT", "REPLAY_BUFFER", "clear_unstarted_run", "load_run_config", "make_logger",
-           "resolved_config_json", "run_metadata", "save_checkpoint", "write_config", "write_final_model"]
+__all__ = ["CHECKPOINT", "REPLAY_BUFFER", "clear_unstarted_run", "kept_checkpoint_path", "load_run_config",
+           "make_logger", "resolved_config_json", "run_metadata", "save_checkpoint", "write_config",
+           "write_final_model"]
 
 CHECKPOINT = Path("checkpoints") / "latest.zip"
 REPLAY_BUFFER = Path("checkpoints") / "latest_replay_buffer.pkl"
@@ -94,16 +95,25 @@ def read_state(run_dir: Path) -> dict[str, Any]:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def save_checkpoint(model: Any, run_dir: Path) -> Path:
-    """Write checkpoints/latest.zip, its replay buffer and state.json (with the run's reward scale)."""
+def save_checkpoint(model: Any, run_dir: Path, *, keep: bool = False) -> Path:
+    """Write checkpoints/latest.zip, its replay buffer and state.json (with the run's reward scale); with
+    ``keep``, also a copy of the model as checkpoints/step_N.zip (N = env steps so far) that later ones leave."""
     (run_dir / CHECKPOINT).parent.mkdir(exist_ok=True)
     with atomic_path(run_dir / CHECKPOINT) as temporary:
         model.save(temporary)
+    if keep:
+        with atomic_path(kept_checkpoint_path(run_dir, model.num_timesteps)) as temporary:
+            shutil.copyfile(run_dir / CHECKPOINT, temporary)
     with atomic_path(run_dir / REPLAY_BUFFER) as temporary:
         model.save_replay_buffer(temporary)
     state = {"num_timesteps": model.num_timesteps, "reward_scale": model.run_reward_scale()}
     atomic_write_text(run_dir / STATE, json.dumps(state) + "\n")
     return run_dir / CHECKPOINT
+
+
+def kept_checkpoint_path(run_dir: Path, step: int) -> Path:
+    """checkpoints/step_N.zip: the model kept at env step ``step`` (keep_checkpoints)."""
+    return Path(run_dir) / CHECKPOINT.parent / f"step_{step}.zip"
 
 
 def make_logger(run_dir: Path, start_step: int) -> Any:

@@ -156,6 +156,7 @@ def test_train_evaluate_reward_plot(demo_file, tmp_path):
     steps = [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())]
     assert steps == [0, 200, 400]
     assert not (run / "checkpoints" / "latest_replay_buffer.pkl").exists()  # finished: nothing will resume it
+    assert not list((run / "checkpoints").glob("step_*.zip"))  # keep_checkpoints is off by default
     again = invoke("train", "--steps", "400", "--out", run, "--demos", demo_file)
     assert again.exit_code == 2 and "already holds a run" in again.output
 
@@ -180,8 +181,11 @@ def test_relative_policy_inputs_train_on_full_observations_for_the_reward(demo_f
     """The learner sees 11 relative values; the OT reward, the demos on disk and saved rollouts keep all 39."""
     run = tmp_path / "run"
     result = invoke("train", "--steps", "300", "--out", run, "--demos", demo_file, "--set", "policy_inputs=relative",
-                    *TINY)
+                    "--set", "keep_checkpoints=true", *TINY)
     assert result.exit_code == 0, result.output
+    kept = sorted(path.name for path in (run / "checkpoints").glob("step_*.zip"))
+    assert kept == ["step_200.zip"]  # checkpoint_every=200; the end of the run is final_model.zip and latest.zip
+    assert KOIDDPG.load(run / "checkpoints" / kept[0], device="cpu").num_timesteps == 200
     model = KOIDDPG.load(run / "final_model.zip", device="cpu")
     assert model.observation_space.shape == (11,)
     demo = load_demos(demo_file)[0]
