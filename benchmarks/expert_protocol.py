@@ -30,33 +30,23 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
 
 
-def expert_episodes(task: str, episodes: int, seed: int) -> dict[str, float]:
-    from koi_sb3.metaworld_env import import_metaworld, make_metaworld_env
-
-    env = make_metaworld_env(task, max_steps=150, task_variation=None, action_repeat=2, variation_seed=seed)
-    expert: Any = import_metaworld().policies.ENV_POLICY_MAP[task]()
-    ever, last = [], []
-    for _ in range(episodes):
-        observation, _ = env.reset()
-        done, succeeded, info = False, False, dict[str, Any]()
-        while not done:
-            observation, _, terminated, truncated, info = env.step(np.clip(expert.get_action(observation), -1, 1))
-            succeeded = succeeded or bool(info["is_success"])
-            done = terminated or truncated
-        ever.append(succeeded)
-        last.append(bool(info["is_success"]))
-    return {"success_at_some_step": float(np.mean(ever)), "success_at_last_step": float(np.mean(last))}
-
-
-def held_expert_episodes(task: str, episodes: int, seed: int, hold_after: int = 5) -> dict[str, float]:
-    """Success at the last step of the expert held still from ``hold_after`` steps after its first success
+def expert_episodes(task: str, episodes: int, seed: int, hold_after: int = 5) -> dict[str, float]:
+    """The scripted expert's full-length episodes on ``episodes`` random variations: success at some step, at
+    the last step, and at the last step when held still from ``hold_after`` steps after its first success
     (what ``demo_length=full`` records where the expert drifts off), on the same variations."""
     from koi_sb3.metaworld_env import import_metaworld, make_metaworld_env, run_expert_episode
 
-    env = make_metaworld_env(task, max_steps=150, task_variation=None, action_repeat=2, variation_seed=seed)
-    expert: Any = import_metaworld().policies.ENV_POLICY_MAP[task]()
-    held = [run_expert_episode(env, expert, 150, render=False, hold_after=hold_after) for _ in range(episodes)]
-    return {"success_at_last_step_held": float(np.mean([h is not None and h.infos["success"][-1] for h in held]))}
+    def run(hold: int | None) -> list[Any]:
+        env = make_metaworld_env(task, max_steps=150, task_variation=None, action_repeat=2, variation_seed=seed)
+        expert: Any = import_metaworld().policies.ENV_POLICY_MAP[task]()
+        return [run_expert_episode(env, expert, 150, render=False, hold_after=hold) for _ in range(episodes)]
+
+    def at_last_step(demos: list[Any]) -> float:  # None: never successful
+        return float(np.mean([demo is not None and bool(demo.infos["success"][-1]) for demo in demos]))
+
+    free = run(None)
+    return {"success_at_some_step": float(np.mean([demo is not None for demo in free])),
+            "success_at_last_step": at_last_step(free), "success_at_last_step_held": at_last_step(run(hold_after))}
 
 
 def reward_preference(task: str, episodes: int, seed: int) -> dict[str, float]:
@@ -116,7 +106,6 @@ def main() -> None:
         first = int(np.argmax(demo.infos["success"]))
         results.append({"task": task, "demo_steps": demo.num_steps, "first_success_step": first,
                         **expert_episodes(task, args.episodes, args.seed),
-                        **held_expert_episodes(task, args.episodes, args.seed),
                         **reward_preference(task, args.preference_episodes, args.seed)})
     payload = {"command": "python benchmarks/expert_protocol.py", "machine": f"{platform.machine()}, "
                f"{os.cpu_count()} cores", "date": time.strftime("%Y-%m-%d"), "episodes": args.episodes,
