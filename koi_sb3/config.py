@@ -66,13 +66,15 @@ METHODS: dict[str, tuple[str | None, MotionSource]] = {
 # one deterministic evaluation episode is all there is to see). "native": any other suite's env
 # as it comes (its own episode limit, no action repeat), z-scored OT features, 10 evaluation episodes.
 # Meta-World's "paper" protocol also takes the learner's defaults of session 11 (relative policy inputs,
-# full-length demos, the calibrated proposal margin); "fixed-variation" keeps the settings it was measured with.
+# full-length demos, the calibrated proposal margin) and, for state observations, RLPD's critic pieces of
+# session 13 (STATE_ONLY_PRESET_FIELDS); "fixed-variation" keeps the settings it was measured with.
 # "libero": the paper's LIBERO setting (a random one of the task's 50 initial states at every reset, 200-step
 # cap, no action repeat or frame stack, 128x128 images, 5 demos, exploration std 0.05, +5 reward per step of a
 # successful episode).
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
-              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter"},
+              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter",
+              "critic_layer_norm": True, "demo_batch_fraction": 0.5},
     "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "learning_starts": 1000,
                         "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1, "bc_weight_mode": "linear",
                         "policy_inputs": "observation", "demo_length": "cut", "proposal_margin": 0.0},
@@ -84,6 +86,10 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
                "features": "standardized", "num_demos": 5, "exploration_std": 0.05, "success_bonus": 5.0,
                "frame_stack": 1, "image_size": 128, "proposal_margin": 0.0},
 }
+
+# Preset fields measured on state observations only: a pixel run keeps the field's own default (its learned
+# reward has no demo rewards to mix into a batch, and LayerNorm critics were not run on pixels).
+STATE_ONLY_PRESET_FIELDS = ("critic_layer_norm", "demo_batch_fraction")
 
 
 @dataclass(frozen=True)
@@ -218,9 +224,11 @@ class TrainConfig:
     diagnostics_every: int = 5000
     """Env steps between the diag/* records (critic against returns; 0 turns them off)."""
     critic_layer_norm: bool = False
-    """LayerNorm after every hidden layer of the Q heads (RLPD; not in the public code)."""
+    """LayerNorm after every hidden layer of the Q heads (RLPD; not in the public code; on in the Meta-World paper
+    protocol's state runs since session 13: docs/benchmarks.md)."""
     demo_batch_fraction: float = 0.0
-    """Share of each update's batch taken from the demo's own transitions (RLPD; the public code: 0)."""
+    """Share of each update's batch taken from the demo's own transitions (RLPD; the public code: 0; 0.5 in the
+    Meta-World paper protocol's state runs since session 13)."""
     bc_on_replay: bool = False
     """Also pull the actor toward the frozen BC policy on replay states, weighted by lam (not in the public code)."""
     bc_proposals: bool = True
@@ -343,7 +351,10 @@ def config_for_protocol(protocol: str, **values: Any) -> TrainConfig:
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
-    return TrainConfig(protocol=protocol, **{**PROTOCOLS[protocol], **values})
+    preset = PROTOCOLS[protocol]
+    if values.get("obs", "state") != "state":
+        preset = {key: value for key, value in preset.items() if key not in STATE_ONLY_PRESET_FIELDS}
+    return TrainConfig(protocol=protocol, **{**preset, **values})
 
 
 def config_from_json(data: dict[str, Any]) -> TrainConfig:

@@ -91,6 +91,12 @@ def test_protocol_presets_and_explicit_options():
     assert paper["protocol"] == "paper" and paper["task_variation"] is None and paper["action_repeat"] == 2
     assert (paper["bc_steps"], paper["learning_starts"], paper["eval_episodes"]) == (50_000, 6000, 50)
     assert paper["bc_weight_mode"] == "qfilter" and paper["target_noise_clip"] == 0.3
+    assert (paper["critic_layer_norm"], paper["demo_batch_fraction"]) == (True, 0.5)
+    for pixels in (["--obs", "pixels"], ["--set", "obs=pixels"]):  # state-only preset fields, however obs is given
+        config = json.loads(invoke("train", *pixels, "--dry-run").output)
+        assert (config["obs"], config["critic_layer_norm"], config["demo_batch_fraction"]) == ("pixels", False, 0.0)
+    off = json.loads(invoke("train", "--set", "demo_batch_fraction=0", "--dry-run").output)
+    assert (off["critic_layer_norm"], off["demo_batch_fraction"]) == (True, 0.0)
     fixed = json.loads(invoke("train", "--protocol", "fixed-variation", "--bc-steps", "300", "--dry-run").output)
     assert fixed["task_variation"] == 0 and fixed["action_repeat"] == 1 and fixed["bc_weight_mode"] == "linear"
     assert fixed["bc_steps"] == 300  # an explicit option wins over the preset
@@ -120,19 +126,24 @@ def test_configs_from_before_protocols_keep_their_setting():
     assert (resumed.policy_inputs, resumed.demo_length, resumed.proposal_margin) == ("observation", "cut", 0.0)
 
 
-def test_session_11_defaults_apply_to_meta_world_state_runs_only():
+def test_meta_world_defaults_of_sessions_11_and_13_apply_to_state_runs_only():
     from koi_sb3.config import config_for_protocol
     from koi_sb3.pipeline import learner_inputs
     from koi_sb3.suites import get_suite
 
     paper = config_for_protocol("paper", task="drawer-open-v3")
     assert (paper.proposal_margin, learner_inputs(paper)(np.zeros(39)).shape) == ("calibrated", (11,))
+    assert (paper.critic_layer_norm, paper.demo_batch_fraction) == (True, 0.5)  # RLPD's critic pieces, session 13
     pixels = config_for_protocol("paper", task="drawer-open-v3", obs="pixels")
     assert get_suite("metaworld").input_map(pixels) is None  # auto: relative only for state vectors
+    assert (pixels.critic_layer_norm, pixels.demo_batch_fraction) == (False, 0.0)  # no demo rewards on pixels
+    assert config_for_protocol("paper", task="drawer-open-v3", demo_batch_fraction=0.25).demo_batch_fraction == 0.25
     fixed = config_for_protocol("fixed-variation", task="drawer-open-v3")
     assert (fixed.policy_inputs, fixed.demo_length, fixed.proposal_margin) == ("observation", "cut", 0.0)
+    assert (fixed.critic_layer_norm, fixed.demo_batch_fraction) == (False, 0.0)
     native = config_for_protocol("native", suite="gymnasium", task="Pendulum-v1")
     get_suite("gymnasium").check(native)  # auto is every suite's own choice
+    assert (native.critic_layer_norm, native.demo_batch_fraction) == (False, 0.0)
     assert native.proposal_margin == 0.0 and learner_inputs(native)(np.zeros(3)).shape == (3,)
 
 
