@@ -489,21 +489,17 @@ def train(
     assert task_name is not None
     given = {"bc_steps": bc_steps, "bc_weight_mode": bc_weight_mode, "eval_every": eval_every,
              "eval_episodes": eval_episodes}
-    values = dict(
-        method=method or "koi", steps=20_000 if steps is None else steps, seed=seed,
-        demos=str(demos) if demos else None, semantic=semantic, semantic_indices=parse_ints(indices, "--indices"),
-        semantic_flags=parse_names(flags), motion=motion, marginal=marginal, vlm_model=model, vlm_base_url=base_url,
+    config = env_config(
+        suite_name, task_name, env_kwargs, success_key, protocol, method=method or "koi",
+        steps=20_000 if steps is None else steps, seed=seed, demos=str(demos) if demos else None,
+        semantic=semantic, semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags),
+        motion=motion, marginal=marginal, vlm_model=model, vlm_base_url=base_url,
         vlm_subgoals=parse_subgoals(subgoals), net_arch=(1024, 1024) if paper_network else (256, 256), obs=obs,
         **{key: value for key, value in given.items() if value is not None}, keep_replay_buffer=keep_buffer,
     )
     overrides = dict(parse_setting(s) for s in setting or [])
-    env_fields = ("suite", "task", "env_kwargs", "success_key", "protocol")
-    # --set goes into the preset's resolution (--set obs=pixels drops the state-only preset fields) ...
-    config = env_config(suite_name, task_name, env_kwargs, success_key, protocol,
-                        **{**values, **{key: value for key, value in overrides.items() if key not in env_fields}})
-    env_overrides = {key: value for key, value in overrides.items() if key in env_fields}
-    if env_overrides:  # ... except the fields that choose the env and preset themselves
-        config = replace(config, **env_overrides)
+    if overrides:
+        config = replace(config, **overrides)
     run_dir = out or Path("runs") / path_part(config.task) / config.method / f"seed{config.seed}"
     if resume:
         stored = load_run_config(run_dir)

@@ -66,18 +66,18 @@ METHODS: dict[str, tuple[str | None, MotionSource]] = {
 # one deterministic evaluation episode is all there is to see). "native": any other suite's env
 # as it comes (its own episode limit, no action repeat), z-scored OT features, 10 evaluation episodes.
 # Meta-World's "paper" protocol also takes the learner's defaults of session 11 (relative policy inputs,
-# full-length demos, the calibrated proposal margin) and, for state observations, RLPD's critic pieces of
-# session 13 (STATE_ONLY_PRESET_FIELDS); "fixed-variation" keeps the settings it was measured with.
+# full-length demos, the calibrated proposal margin) and, through "auto", RLPD's critic pieces of session 13 for
+# state observations; "fixed-variation" keeps the settings it was measured with.
 # "libero": the paper's LIBERO setting (a random one of the task's 50 initial states at every reset, 200-step
 # cap, no action repeat or frame stack, 128x128 images, 5 demos, exploration std 0.05, +5 reward per step of a
 # successful episode).
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
-              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter",
-              "critic_layer_norm": True, "demo_batch_fraction": 0.5},
+              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter"},
     "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "learning_starts": 1000,
                         "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1, "bc_weight_mode": "linear",
-                        "policy_inputs": "observation", "demo_length": "cut", "proposal_margin": 0.0},
+                        "policy_inputs": "observation", "demo_length": "cut", "proposal_margin": 0.0,
+                        "critic_layer_norm": False, "demo_batch_fraction": 0.0},
     "native": {"task_variation": None, "action_repeat": 1, "max_episode_steps": None, "learning_starts": 1000,
                "bc_steps": 10_000, "eval_every": 5000, "eval_episodes": 10, "bc_weight_mode": "qfilter",
                "features": "standardized", "proposal_margin": 0.0},
@@ -86,10 +86,6 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
                "features": "standardized", "num_demos": 5, "exploration_std": 0.05, "success_bonus": 5.0,
                "frame_stack": 1, "image_size": 128, "proposal_margin": 0.0},
 }
-
-# Preset fields measured on state observations only: a pixel run keeps the field's own default (its learned
-# reward has no demo rewards to mix into a batch, and LayerNorm critics were not run on pixels).
-STATE_ONLY_PRESET_FIELDS = ("critic_layer_norm", "demo_batch_fraction")
 
 
 @dataclass(frozen=True)
@@ -223,12 +219,13 @@ class TrainConfig:
     """Clip of that noise (the public code's 0.3)."""
     diagnostics_every: int = 5000
     """Env steps between the diag/* records (critic against returns; 0 turns them off)."""
-    critic_layer_norm: bool = False
-    """LayerNorm after every hidden layer of the Q heads (RLPD; not in the public code; on in the Meta-World paper
-    protocol's state runs since session 13: docs/benchmarks.md)."""
-    demo_batch_fraction: float = 0.0
-    """Share of each update's batch taken from the demo's own transitions (RLPD; the public code: 0; 0.5 in the
-    Meta-World paper protocol's state runs since session 13)."""
+    critic_layer_norm: bool | Literal["auto"] = "auto"
+    """LayerNorm after every hidden layer of the Q heads (RLPD; not in the public code): true | false | auto (the
+    suite's choice: on for Meta-World state runs since session 13, docs/benchmarks.md; off elsewhere)."""
+    demo_batch_fraction: float | Literal["auto"] = "auto"
+    """Share of each update's batch taken from the demo's own transitions (RLPD; the public code: 0), in [0, 1) |
+    auto (the suite's choice: 0.5 for Meta-World state runs since session 13; 0 elsewhere, and always for pixels,
+    whose learned reward has no demo rewards to mix in)."""
     bc_on_replay: bool = False
     """Also pull the actor toward the frozen BC policy on replay states, weighted by lam (not in the public code)."""
     bc_proposals: bool = True
@@ -286,6 +283,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_choice("method", self.method, tuple(METHODS))
+        if self.demo_batch_fraction != "auto" and not 0.0 <= self.demo_batch_fraction < 1.0:
+            raise ValueError(f"`demo_batch_fraction` must be in [0, 1) or auto, got {self.demo_batch_fraction!r}")
         check_choice("semantic source", self.semantic, SEMANTIC_SOURCES)
         if self.motion is not None:
             check_choice("motion source", self.motion, MOTION_SOURCES)
@@ -351,10 +350,7 @@ def config_for_protocol(protocol: str, **values: Any) -> TrainConfig:
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
-    preset = PROTOCOLS[protocol]
-    if values.get("obs", "state") != "state":
-        preset = {key: value for key, value in preset.items() if key not in STATE_ONLY_PRESET_FIELDS}
-    return TrainConfig(protocol=protocol, **{**preset, **values})
+    return TrainConfig(protocol=protocol, **{**PROTOCOLS[protocol], **values})
 
 
 def config_from_json(data: dict[str, Any]) -> TrainConfig:
@@ -368,7 +364,8 @@ def config_from_json(data: dict[str, Any]) -> TrainConfig:
                   **values}
     # Written before these fields existed: the code then had the defaults of the time.
     values = {"bc_proposals": False, "features": "standardized", "proposal_margin": 0.0,
-              "policy_inputs": "observation", "demo_length": "cut", **values}
+              "policy_inputs": "observation", "demo_length": "cut", "critic_layer_norm": False,
+              "demo_batch_fraction": 0.0, **values}
     return TrainConfig(**values)
 
 
@@ -392,7 +389,8 @@ def checked_field_value(key: str, value: Any) -> Any:
     expected = hints[key]
     if not _matches(value, expected):
         raise ValueError(f"`{key}` takes {_describe(expected)}; got {value!r}")
-    return float(value) if expected is float else value
+    takes_float = expected is float or float in typing.get_args(expected)
+    return float(value) if takes_float and isinstance(value, int) and not isinstance(value, bool) else value
 
 
 def _matches(value: Any, expected: Any) -> bool:

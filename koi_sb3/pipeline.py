@@ -235,6 +235,7 @@ def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration],
     policy = {"state": "MlpPolicy", "pixels": "CnnPolicy", "pixels+state": "MultiInputPolicy"}[config.obs]
     if config.obs != "state" and not key_states:
         key_states = key_states_for(config, demos)
+    critic_layer_norm, demo_batch_fraction = get_suite(config.suite).critic_pieces(config)
     return KOIDDPG(
         policy, env, demos=observation_demos(config, demos, env.observation_space),
         learned_reward=build_learned_reward(config, demos, key_states, env.observation_space),
@@ -249,12 +250,12 @@ def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration],
         target_noise_clip=config.target_noise_clip, diagnostics_every=config.diagnostics_every,
         learning_rate=config.learning_rate, buffer_size=config.buffer_size, learning_starts=config.learning_starts,
         batch_size=config.batch_size, tau=config.tau, gamma=config.gamma, train_freq=config.train_freq,
-        n_steps=config.n_steps, gradient_steps=config.gradient_steps, demo_batch_fraction=config.demo_batch_fraction,
+        n_steps=config.n_steps, gradient_steps=config.gradient_steps, demo_batch_fraction=demo_batch_fraction,
         bc_on_replay=config.bc_on_replay, bc_proposals=config.bc_proposals, precision=config.precision,
         success_bonus=config.success_bonus,
         device=config.device, seed=config.seed,
         policy_kwargs=policy_kwargs_for(config.net, config.net_arch, config.n_critics,
-                                        critic_layer_norm=config.critic_layer_norm),
+                                        critic_layer_norm=critic_layer_norm),
     )
 
 

@@ -69,10 +69,13 @@ def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
     from stable_baselines3.common.utils import get_device
 
     from koi_sb3.precision import resolve_precision
+    from koi_sb3.suites import get_suite
 
     device = get_device(config.device)
+    layer_norm, demo_fraction = get_suite(config.suite).critic_pieces(config)
     return dumps(config, **run_metadata(), resolved_device=str(device),
-                 resolved_precision=resolve_precision(config.precision, device), **extra)
+                 resolved_precision=resolve_precision(config.precision, device),
+                 resolved_critic_layer_norm=layer_norm, resolved_demo_batch_fraction=demo_fraction, **extra)
 
 
 def write_config(run_dir: Path, config: TrainConfig) -> None:

@@ -1,5 +1,6 @@
 import csv
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from koi_sb3.config import TrainConfig
 from koi_sb3.demos import load_demos
 from koi_sb3.features import relative_state
 from koi_sb3.pipeline import train
+from koi_sb3.suites import get_suite
 
 TINY = ["--set", "max_episode_steps=60", "--set", "learning_starts=100", "--set", "batch_size=64",
         "--set", "checkpoint_every=200", "--set", "diagnostics_every=200", "--bc-steps", "20", "--eval-every", "200",
@@ -91,12 +93,13 @@ def test_protocol_presets_and_explicit_options():
     assert paper["protocol"] == "paper" and paper["task_variation"] is None and paper["action_repeat"] == 2
     assert (paper["bc_steps"], paper["learning_starts"], paper["eval_episodes"]) == (50_000, 6000, 50)
     assert paper["bc_weight_mode"] == "qfilter" and paper["target_noise_clip"] == 0.3
-    assert (paper["critic_layer_norm"], paper["demo_batch_fraction"]) == (True, 0.5)
-    for pixels in (["--obs", "pixels"], ["--set", "obs=pixels"]):  # state-only preset fields, however obs is given
+    assert (paper["critic_layer_norm"], paper["demo_batch_fraction"]) == ("auto", "auto")
+    assert (paper["resolved_critic_layer_norm"], paper["resolved_demo_batch_fraction"]) == (True, 0.5)
+    for pixels in (["--obs", "pixels"], ["--set", "obs=pixels"]):  # auto is off for pixels, however obs is given
         config = json.loads(invoke("train", *pixels, "--dry-run").output)
-        assert (config["obs"], config["critic_layer_norm"], config["demo_batch_fraction"]) == ("pixels", False, 0.0)
+        assert (config["resolved_critic_layer_norm"], config["resolved_demo_batch_fraction"]) == (False, 0.0)
     off = json.loads(invoke("train", "--set", "demo_batch_fraction=0", "--dry-run").output)
-    assert (off["critic_layer_norm"], off["demo_batch_fraction"]) == (True, 0.0)
+    assert (off["resolved_critic_layer_norm"], off["resolved_demo_batch_fraction"]) == (True, 0.0)
     fixed = json.loads(invoke("train", "--protocol", "fixed-variation", "--bc-steps", "300", "--dry-run").output)
     assert fixed["task_variation"] == 0 and fixed["action_repeat"] == 1 and fixed["bc_weight_mode"] == "linear"
     assert fixed["bc_steps"] == 300  # an explicit option wins over the preset
@@ -124,26 +127,34 @@ def test_configs_from_before_protocols_keep_their_setting():
               if key not in ("policy_inputs", "demo_length", "proposal_margin")}
     resumed = config_from_json(before)
     assert (resumed.policy_inputs, resumed.demo_length, resumed.proposal_margin) == ("observation", "cut", 0.0)
+    # And one from before RLPD's critic pieces existed (issue 11): they stay off.
+    before = {key: value for key, value in TrainConfig().to_json().items()
+              if key not in ("critic_layer_norm", "demo_batch_fraction")}
+    assert get_suite("metaworld").critic_pieces(config_from_json(before)) == (False, 0.0)
 
 
 def test_meta_world_defaults_of_sessions_11_and_13_apply_to_state_runs_only():
     from koi_sb3.config import config_for_protocol
     from koi_sb3.pipeline import learner_inputs
-    from koi_sb3.suites import get_suite
 
+    metaworld = get_suite("metaworld")
     paper = config_for_protocol("paper", task="drawer-open-v3")
     assert (paper.proposal_margin, learner_inputs(paper)(np.zeros(39)).shape) == ("calibrated", (11,))
-    assert (paper.critic_layer_norm, paper.demo_batch_fraction) == (True, 0.5)  # RLPD's critic pieces, session 13
+    assert metaworld.critic_pieces(paper) == (True, 0.5)  # RLPD's critic pieces, session 13
+    assert metaworld.critic_pieces(TrainConfig(task="bin-picking-v3")) == (True, 0.5)  # the Python API's too
     pixels = config_for_protocol("paper", task="drawer-open-v3", obs="pixels")
-    assert get_suite("metaworld").input_map(pixels) is None  # auto: relative only for state vectors
-    assert (pixels.critic_layer_norm, pixels.demo_batch_fraction) == (False, 0.0)  # no demo rewards on pixels
-    assert config_for_protocol("paper", task="drawer-open-v3", demo_batch_fraction=0.25).demo_batch_fraction == 0.25
+    assert metaworld.input_map(pixels) is None  # auto: relative only for state vectors
+    assert metaworld.critic_pieces(pixels) == (False, 0.0)  # a learned pixel reward has no demo rewards
+    assert metaworld.critic_pieces(replace(paper, demo_batch_fraction=0.25)) == (True, 0.25)
+    assert metaworld.critic_pieces(replace(paper, critic_layer_norm=False)) == (False, 0.5)
     fixed = config_for_protocol("fixed-variation", task="drawer-open-v3")
     assert (fixed.policy_inputs, fixed.demo_length, fixed.proposal_margin) == ("observation", "cut", 0.0)
-    assert (fixed.critic_layer_norm, fixed.demo_batch_fraction) == (False, 0.0)
+    assert metaworld.critic_pieces(fixed) == (False, 0.0)
     native = config_for_protocol("native", suite="gymnasium", task="Pendulum-v1")
     get_suite("gymnasium").check(native)  # auto is every suite's own choice
-    assert (native.critic_layer_norm, native.demo_batch_fraction) == (False, 0.0)
+    assert get_suite("gymnasium").critic_pieces(native) == (False, 0.0)
+    with pytest.raises(ValueError, match=r"`demo_batch_fraction` must be in \[0, 1\) or auto, got 1.0"):
+        TrainConfig(demo_batch_fraction=1.0)
     assert native.proposal_margin == 0.0 and learner_inputs(native)(np.zeros(3)).shape == (3,)
 
 
