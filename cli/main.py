@@ -37,7 +37,7 @@ for _module in ("gymnasium.utils.passive_env_checker", "metaworld.policies.polic
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="KOI (key-state guided online imitation) with Stable-Baselines3, on Meta-World or any "
                        "gymnasium env.")
-console = Console()
+console = Console(soft_wrap=True)  # a message naming a path stays one line (the terminal wraps it, a log does not)
 errors = Console(stderr=True, soft_wrap=True)  # one unbroken line per error
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -46,7 +46,7 @@ def print_table(table: Table) -> None:
     """Print ``table`` on stdout; off a terminal (a pipe, a log file) at its natural width, since rich would
     squeeze it into 80 columns and cut every cell of a wide table to a character or two."""
     if console.is_terminal:
-        console.print(table)
+        console.print(table, soft_wrap=False)
         return
     natural = console.measure(table, options=console.options.update(max_width=10_000)).maximum
     Console(width=max(console.width, natural)).print(table)  # print(width=) is capped at the console's width

@@ -112,6 +112,7 @@ def test_a_minari_dataset_import(tmp_path, monkeypatch):
     result = invoke("collect", "--minari", "pendulum/scripted-v0", "--env", "Pendulum-v1", "--episodes", 2,
                     "--out", tmp_path / "demos")
     assert result.exit_code == 0 and "wrote 2 demo(s) of Pendulum-v1 (20, 20 steps)" in result.output, result.output
+    assert f"to {tmp_path / 'demos' / 'demos.npz'}\n" in result.output  # one line off a terminal, not cut at 80
     one_line_error(invoke("collect", "--minari", "pendulum/scripted-v0", "--env", "MountainCarContinuous-v0",
                           "--out", tmp_path / "bad"),
                    "Minari dataset 'pendulum/scripted-v0' has observation space", "but the env's is")
