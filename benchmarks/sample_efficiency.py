@@ -53,7 +53,7 @@ def summarise(run_dirs: list[Path], report_steps: list[int]) -> list[dict[str, A
     return summarise_runs(groups, report_steps)
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["drawer-open-v3", "bin-picking-v3"])
     parser.add_argument("--methods", nargs="+", default=["koi", "rot", "bc"])
@@ -69,22 +69,52 @@ def main() -> None:
     parser.add_argument("--name", default="sample_efficiency", help="results file name in docs/")
     parser.add_argument("--aggregate", nargs="+", type=Path, metavar="RUN_DIR",
                         help="only summarise these finished run directories (grouped by their LABEL folder)")
+    return parser
+
+
+def parse_overrides(parser: argparse.ArgumentParser, settings: list[str]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` pairs as TrainConfig fields; the grid's own flags (seeds, steps, ...) are refused."""
+    overrides = dict((key, parse_value(value)) for key, _, value in (s.partition("=") for s in settings))
+    own_flags = {"task": "--tasks", "method": "--methods", "seed": "--seeds", "steps": "--steps",
+                 "eval_every": "--eval-every", "eval_episodes": "--eval-episodes"}
+    for key in sorted(overrides.keys() & own_flags.keys()):
+        parser.error(f"--set {key}=...: give it as {own_flags[key]}")
+    return overrides
+
+
+def grid_runs(args: argparse.Namespace, overrides: dict[str, Any]) -> list[SweepRun]:
+    """One SweepRun per task x method x seed; ``overrides`` (``--set``) win over the grid's own settings.
+
+    Example:
+        >>> parser = build_parser()
+        >>> args = parser.parse_args(["--tasks", "door-open-v3", "--methods", "koi", "--seeds", "2"])
+        >>> [run] = grid_runs(args, parse_overrides(parser, ["checkpoint_every=2000"]))
+        >>> run.config.checkpoint_every, run.config.seed
+        (2000, 2)
+    """
+    runs: list[SweepRun] = []
+    for task in args.tasks:
+        for method in args.methods:
+            label = f"{method}[{args.variant}]" if args.variant else method
+            for seed in args.seeds:
+                grid = dict(task=task, method=method, seed=seed, steps=args.steps, eval_every=args.eval_every,
+                            eval_episodes=args.eval_episodes, torch_threads=1,
+                            checkpoint_every=max(args.steps // 4, 1000))
+                config = replace(TrainConfig(), **(grid | overrides))  # --set wins (checkpoint_every=10000, say)
+                runs.append(SweepRun(config, args.root / task / label / f"seed{seed}", label))
+    return runs
+
+
+def main() -> None:
+    parser = build_parser()
     args = parser.parse_args()
     if args.aggregate:
         steps = max(int(json.loads((d / "config.json").read_text())["steps"]) for d in args.aggregate)
         report(args.aggregate, steps, args.name, {}, 0.0)
         return
 
-    overrides = dict((key, parse_value(value)) for key, _, value in (s.partition("=") for s in args.settings))
-    runs: list[SweepRun] = []
-    for task in args.tasks:
-        for method in args.methods:
-            label = f"{method}[{args.variant}]" if args.variant else method
-            for seed in args.seeds:
-                config = replace(TrainConfig(), task=task, method=method, seed=seed, steps=args.steps,
-                                 eval_every=args.eval_every, eval_episodes=args.eval_episodes, torch_threads=1,
-                                 checkpoint_every=max(args.steps // 4, 1000), **overrides)
-                runs.append(SweepRun(config, args.root / task / label / f"seed{seed}", label))
+    overrides = parse_overrides(parser, args.settings)
+    runs = grid_runs(args, overrides)
     start = time.time()
 
     def show(outcome: RunOutcome) -> None:
