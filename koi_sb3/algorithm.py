@@ -52,10 +52,12 @@ from koi_sb3.choices import (
     BC_LOSS_FORMS,
     BC_WEIGHT_MODES,
     CONSERVATIVE_FORMS,
+    MARGIN_FLOORS,
     PRECISIONS,
     BCLossForm,
     BCWeightMode,
     ConservativeForm,
+    MarginFloor,
     Precision,
     check_choice,
 )
@@ -178,6 +180,11 @@ class KOIDDPG(DDPG):
             than BC's (:meth:`calibrate_proposal_margin`).
         proposal_margin_episodes: the window of that measurement, in episodes (at most 20, the
             replay buffer's record of recent episodes).
+        margin_floor: with ``"calibrated"``, ``"bc-gap"`` keeps the margin at least the critic's mean
+            overrating of BC's own executed steps (``gap_bc``, floored at 0): while the critic is that
+            wrong about the actions it has seen the outcome of, a smaller difference between its values
+            of the two proposals is within its error ("none": the excess alone; not in IBRL or the
+            public code).
         margin_probe_every: with ``"calibrated"``, every k-th training episode acts with IBRL's rule
             (no margin), so that the actor's choices keep being measured while the margin would
             shut them out (0: never; without such episodes a margin that has shut the actor out
@@ -235,6 +242,7 @@ class KOIDDPG(DDPG):
         proposal_margin: float | str = 0.0,
         proposal_margin_episodes: int = 20,
         margin_probe_every: int = 4,
+        margin_floor: MarginFloor = "none",
         precision: Precision = "fp32",
         success_bonus: float = 0.0,
         reward_info_key: str | None = REWARD_INFO_KEY,
@@ -289,6 +297,10 @@ class KOIDDPG(DDPG):
         if (calibrated or proposal_margin) and not bc_proposals:
             raise ValueError(f"`proposal_margin={proposal_margin!r}` is a margin between the actor's and BC's "
                              "proposals: it needs `bc_proposals=True`")
+        check_choice("margin_floor", margin_floor, MARGIN_FLOORS)
+        if margin_floor != "none" and not calibrated:
+            raise ValueError(f"`margin_floor={margin_floor!r}` floors the calibrated margin: it needs "
+                             f"proposal_margin='calibrated', got {proposal_margin!r}")
         if margin_probe_every < 0:
             raise ValueError(f"`margin_probe_every` must be >= 0, got {margin_probe_every}")
         if not 1 <= proposal_margin_episodes <= 20:
@@ -353,6 +365,7 @@ class KOIDDPG(DDPG):
         self.proposal_margin = proposal_margin
         self.proposal_margin_episodes = proposal_margin_episodes
         self.margin_probe_every = margin_probe_every
+        self.margin_floor = margin_floor
         # The margin in use (a measured one starts at IBRL's 0) and what the last calibration saw.
         self.margin = 0.0 if calibrated else float(proposal_margin)
         self.margin_record: dict[str, float] = {}
@@ -854,9 +867,10 @@ class KOIDDPG(DDPG):
         the discounted return to the episode's end plus ``gamma^(T - t)`` times the value (at the action
         that would act) of the state a time-limited episode stopped in, since the critic bootstraps there.
         The margin is the mean gap on the steps where the actor's proposal acted less the mean gap on
-        those where BC's did, floored at 0; it stays as it was while either has fewer than ``min_steps``
-        steps in the window. ``margin_record`` (logged as ``proposals/*``) keeps ``margin``, ``gap_actor``,
-        ``gap_bc`` and ``actor_share``, the share of those steps where the actor's proposal acted.
+        those where BC's did, floored at 0 (with ``margin_floor="bc-gap"``, at BC's mean gap if that is
+        larger); it stays as it was while either has fewer than ``min_steps`` steps in the window.
+        ``margin_record`` (logged as ``proposals/*``) keeps ``margin``, ``gap_actor``, ``gap_bc`` and
+        ``actor_share``, the share of those steps where the actor's proposal acted.
 
         Example:
             >>> model.calibrate_proposal_margin() >= 0  # doctest: +SKIP
@@ -887,7 +901,8 @@ class KOIDDPG(DDPG):
         record = {"actor_share": len(actor) / max(len(actor) + len(bc), 1)}
         if len(actor) >= min_steps and len(bc) >= min_steps:
             record.update(gap_actor=float(actor.mean()), gap_bc=float(bc.mean()))
-            self.margin = max(0.0, record["gap_actor"] - record["gap_bc"])
+            floor = max(0.0, record["gap_bc"]) if self.margin_floor == "bc-gap" else 0.0
+            self.margin = max(floor, record["gap_actor"] - record["gap_bc"])
         self.margin_record = {**record, "margin": self.margin}
         return self.margin
 

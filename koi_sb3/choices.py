@@ -36,6 +36,7 @@ DemoLength = Literal["auto", "full", "cut"]
 PixelRewardFeatures = Literal["target-encoder", "random-encoder", "raw"]
 NetShape = Literal["sb3", "public-code"]
 ConservativeForm = Literal["cql", "cal-ql"]
+MarginFloor = Literal["none", "bc-gap"]
 
 BC_WEIGHT_MODES: tuple[BCWeightMode, ...] = get_args(BCWeightMode)
 BC_LOSS_FORMS: tuple[BCLossForm, ...] = get_args(BCLossForm)
@@ -49,6 +50,7 @@ POLICY_INPUTS: tuple[PolicyInputs, ...] = get_args(PolicyInputs)
 DEMO_LENGTHS: tuple[DemoLength, ...] = get_args(DemoLength)
 NETWORKS: tuple[NetShape, ...] = get_args(NetShape)
 CONSERVATIVE_FORMS: tuple[ConservativeForm, ...] = get_args(ConservativeForm)
+MARGIN_FLOORS: tuple[MarginFloor, ...] = get_args(MarginFloor)
 PIXEL_REWARD_FEATURES: tuple[PixelRewardFeatures, ...] = get_args(PixelRewardFeatures)
 
 

@@ -22,6 +22,7 @@ from koi_sb3.choices import (
     CONSERVATIVE_FORMS,
     DEMO_LENGTHS,
     FEATURES,
+    MARGIN_FLOORS,
     MARGINAL_PRESETS,
     MOTION_SOURCES,
     NETWORKS,
@@ -36,6 +37,7 @@ from koi_sb3.choices import (
     DemoLength,
     Features,
     MarginalPreset,
+    MarginFloor,
     MotionSource,
     NetShape,
     ObservationMode,
@@ -238,6 +240,9 @@ class TrainConfig:
     default since session 11, 0 in the other presets, where it was not measured)."""
     proposal_margin_episodes: int = 20
     """Episodes in the calibrated margin's window (1-20)."""
+    margin_floor: MarginFloor = "none"
+    """none | bc-gap: the calibrated margin at least the critic's mean overrating of BC's own executed steps
+    (its measured error on the actions it has seen the outcome of; not in IBRL or the public code)."""
     margin_probe_every: int = 4
     """With the calibrated margin, every k-th training episode acts with IBRL's rule (no margin), so the actor's
     choices keep being measured (0: never)."""
@@ -292,6 +297,7 @@ class TrainConfig:
         check_choice("protocol", self.protocol, tuple(PROTOCOLS))
         check_choice("net", self.net, NETWORKS)
         check_choice("conservative_form", self.conservative_form, CONSERVATIVE_FORMS)
+        check_choice("margin_floor", self.margin_floor, MARGIN_FLOORS)
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
         check_choice("demo_length", self.demo_length, DEMO_LENGTHS)

@@ -716,6 +716,12 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
     assert min(actor.sum(), (~actor).sum()) >= 30
     assert model.calibrate_proposal_margin(min_steps=30) == pytest.approx(expected, abs=1e-5)
     assert model.margin_record["actor_share"] == pytest.approx(float(actor.mean()))
+    model.margin_floor = "bc-gap"  # the margin at least the critic's overrating of BC's own steps
+    gap_bc = -float(returns[~actor].mean())
+    assert gap_bc > expected + 0.5 and model.margin_record["gap_bc"] == pytest.approx(gap_bc, abs=1e-5)
+    assert model.calibrate_proposal_margin(min_steps=30) == pytest.approx(gap_bc, abs=1e-5)
+    model.margin_floor = "none"
+    assert model.calibrate_proposal_margin(min_steps=30) == pytest.approx(expected, abs=1e-5)
     with th.no_grad():  # Q(s, a) = 50 a: the actor's steps (the larger actions) rated above BC's
         model.critic.q_networks[0][0].weight[0, 4] = 50.0
     overrated = model.calibrate_proposal_margin(min_steps=30)
@@ -743,7 +749,9 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
     for bad, match in (({"proposal_margin": -1.0}, "number >= 0 or 'calibrated'"),
                        ({"proposal_margin": "bogus"}, "number >= 0 or 'calibrated'"),
                        ({"proposal_margin_episodes": 21}, r"proposal_margin_episodes` must be in \[1, 20\]"),
-                       ({"margin_probe_every": -1}, "margin_probe_every` must be >= 0")):
+                       ({"margin_probe_every": -1}, "margin_probe_every` must be >= 0"),
+                       ({"proposal_margin": "calibrated", "margin_floor": "bogus"}, "unknown margin_floor 'bogus'"),
+                       ({"proposal_margin": 0.5, "margin_floor": "bc-gap"}, "needs proposal_margin='calibrated'")):
         with pytest.raises(ValueError, match=match):
             KOIDDPG("MlpPolicy", env, bc_proposals=True, **bad, **SMALL)
     with pytest.raises(ValueError, match="needs `bc_proposals=True`"):
