@@ -298,6 +298,9 @@ class TrainConfig:
         check_choice("net", self.net, NETWORKS)
         check_choice("conservative_form", self.conservative_form, CONSERVATIVE_FORMS)
         check_choice("margin_floor", self.margin_floor, MARGIN_FLOORS)
+        if self.margin_floor != "none" and self.proposal_margin != "calibrated":
+            raise ValueError(f"margin_floor={self.margin_floor} floors the calibrated margin: it needs "
+                             f"proposal_margin=calibrated, got {self.proposal_margin!r}")
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
         check_choice("demo_length", self.demo_length, DEMO_LENGTHS)

@@ -155,6 +155,9 @@ def test_meta_world_defaults_of_sessions_11_and_13_apply_to_state_runs_only():
     assert get_suite("gymnasium").critic_pieces(native) == (False, 0.0)
     with pytest.raises(ValueError, match=r"`demo_batch_fraction` must be in \[0, 1\) or auto, got 1.0"):
         TrainConfig(demo_batch_fraction=1.0)
+    assert replace(paper, margin_floor="bc-gap").margin_floor == "bc-gap"
+    with pytest.raises(ValueError, match="margin_floor=bc-gap floors the calibrated margin: it needs proposal_margin"):
+        replace(fixed, margin_floor="bc-gap")  # the fixed-variation preset's margin is 0
     assert native.proposal_margin == 0.0 and learner_inputs(native)(np.zeros(3)).shape == (3,)
 
 
