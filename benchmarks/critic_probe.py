@@ -1,17 +1,17 @@
 """What a run's critic believes against what its policies get: Q against Monte-Carlo returns per policy.
 
-For a finished run (or one of its checkpoints), rolls out three deterministic policies on the
-run's evaluation env: the BC policy (``bc``), the actor (``actor``) and, for runs with BC
-proposals, the policy that acts and is evaluated (``proposals``: per state whichever of the
-two the critic rates higher). For each it reports the success rate, the run's own OT return
-(its demos, key states and reward scale), the critic's ``Q(s, a)`` of the actions taken (min
-over heads), the discounted return those steps got to the episode's end and, for the proposals,
-how often the choice between the two policies changes from one step to the next, and how the
-per-step gap ``Q - MC`` goes with the distance ``||pi(s) - pi_bc(s)||`` between the two proposals
-at the state (is the critic's error where the actor's action is far from BC's?). With rewards
-<= 0 the gap ``Q - MC`` above 0 is overestimation (a lower bound: the critic also counts
-what comes after the time limit). A critic that ranks the actor above BC while the actor's
-return is the lower one is the cause of a dip, not the reward.
+For a finished run (or one of its checkpoints), rolls out three deterministic policies on the run's
+evaluation env: the BC policy (``bc``), the actor (``actor``) and, for runs with BC proposals, the
+policy that acts and is evaluated (``proposals``: per state whichever of the two the critic rates
+higher, the actor's less the model's ``margin`` as in ``predict``). For each it reports the success
+rate, the run's own OT return (its demos, key states and reward scale), the critic's ``Q(s, a)`` of
+the actions taken (min over heads), the discounted return those steps got to the episode's end and,
+for the proposals, how often the choice between the two policies changes from one step to the next,
+and how the per-step gap ``Q - MC`` goes with the distance ``||pi(s) - pi_bc(s)||`` between the two
+proposals at the state (is the critic's error where the actor's action is far from BC's?). With
+rewards <= 0 the gap ``Q - MC`` above 0 is overestimation (a lower bound: the critic also counts
+what comes after the time limit). A critic that ranks the actor above BC while the actor's return is
+the lower one is the cause of a dip, not the reward.
 
     python benchmarks/critic_probe.py RUN_DIR [RUN_DIR ...] --episodes 30 --name critic_probe
 
@@ -68,7 +68,8 @@ def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
     model = KOIDDPG.load(run_dir / model_file, device="cpu")
     reward = build_reward_env(config, demos, load_key_states(run_dir / "keystates.json", demos), reward_scale=scale)
     inputs = learner_inputs(config)
-    record: dict[str, Any] = {"run": str(run_dir), "model": model_file, "task": config.task, "episodes": episodes}
+    record: dict[str, Any] = {"run": str(run_dir), "model": model_file, "task": config.task, "episodes": episodes,
+                              "margin": float(model.margin)}
     policies = POLICIES if model.bc_proposals else POLICIES[:2]
     for policy in policies:
         env = make_task_env(config, evaluation=True)
@@ -83,7 +84,8 @@ def probe(run_dir: Path, model_file: str, episodes: int) -> dict[str, Any]:
                 with th.no_grad():
                     actor_action, bc_action = model.actor(x), model.bc_actor(x)
                     q_actor, q_bc = model._q(x, actor_action).item(), model._q(x, bc_action).item()
-                use_actor = {"bc": False, "actor": True, "proposals": q_actor >= q_bc}[policy]
+                # The proposals act as the run evaluates them: the actor's only where it beats BC's by the margin.
+                use_actor = {"bc": False, "actor": True, "proposals": q_actor >= q_bc + model.margin}[policy]
                 q_values.append(q_actor if use_actor else q_bc)
                 chose_actor.append(use_actor)
                 distances.append(float(th.linalg.vector_norm(actor_action - bc_action)))
