@@ -175,7 +175,8 @@ class KOIDDPG(DDPG):
             ``"calibrated"`` measures it: after each finished episode, over the executed steps of the
             last ``proposal_margin_episodes`` episodes, the critic's excess of ``Q(s, a)`` over the
             return those steps got (``G_t`` plus the discounted value of the episode's last state) on
-            the steps where the actor's proposal acted, minus the same on the steps where BC's did,
+            the steps where the actor's proposal acted, minus the same on the steps where BC's did (steps
+            where the two proposals were the same, as before the actor's first update, count for neither),
             floored at 0: how much more the critic has been shown to overrate the actor's choices
             than BC's (:meth:`calibrate_proposal_margin`).
         proposal_margin_episodes: the window of that measurement, in episodes (at most 20, the
@@ -369,7 +370,8 @@ class KOIDDPG(DDPG):
         # The margin in use (a measured one starts at IBRL's 0) and what the last calibration saw.
         self.margin = 0.0 if calibrated else float(proposal_margin)
         self.margin_record: dict[str, float] = {}
-        self._last_choice: np.ndarray | None = None  # (n_envs,) True where BC's proposal acted, while acting
+        # (n_envs,) int8 while acting: 1 where BC's proposal acted, 0 the actor's, -1 where the two were the same
+        self._last_choice: np.ndarray | None = None
         self._acting = False
         self.precision = precision
         self.learned_reward = learned_reward
@@ -416,8 +418,9 @@ class KOIDDPG(DDPG):
         self.demo_observations = th.zeros((0, obs_dim), device=self.device)
         self.demo_states = th.zeros((0, obs_dim), device=self.device)  # every state, the last ones too
         self.demo_actions = th.zeros((0, act_dim), device=self.device)
-        # Per replay slot: 1 where BC's proposal acted, 0 the actor's, -1 unknown (the calibrated margin's; like
-        # the buffer's other per-slot records it is not saved with the model, and a resumed run refills it).
+        # Per replay slot: 1 where BC's proposal acted, 0 the actor's, -1 no choice or unknown (the calibrated
+        # margin's; like the buffer's other per-slot records it is not saved with the model, and a resumed run
+        # refills it).
         self.bc_chosen = np.full((self.buffer_size, self.n_envs), -1, dtype=np.int8)
         self.ot_episode_rewards: deque[float] = deque(maxlen=100)
         self.chosen_demos: deque[int] = deque(maxlen=100)
@@ -695,7 +698,10 @@ class KOIDDPG(DDPG):
             margin = 0.0 if self._acting and self._margin_probe_episode() else self.margin
             use_bc = self._q(observations, bc_actions) + margin > self._q(observations, actions)
         if self._acting and self.proposal_margin == "calibrated":
-            self._last_choice = use_bc[:, 0].cpu().numpy()
+            # Until the actor's first update it is BC's copy: its proposal is BC's, so no choice was made and
+            # the step says nothing about the critic's error on either (the calibration leaves it out).
+            same = (actions == bc_actions).all(dim=1)
+            self._last_choice = th.where(same, -1, use_bc[:, 0].to(th.int8)).cpu().numpy()
         return th.where(use_bc, bc_actions, actions)
 
     def predict(self, observation: np.ndarray | dict[str, np.ndarray], state: tuple[np.ndarray, ...] | None = None,
@@ -867,8 +873,10 @@ class KOIDDPG(DDPG):
         the discounted return to the episode's end plus ``gamma^(T - t)`` times the value (at the action
         that would act) of the state a time-limited episode stopped in, since the critic bootstraps there.
         The margin is the mean gap on the steps where the actor's proposal acted less the mean gap on
-        those where BC's did, floored at 0 (with ``margin_floor="bc-gap"``, at BC's mean gap if that is
-        larger); it stays as it was while either has fewer than ``min_steps`` steps in the window.
+        those where BC's did (steps where the two proposals were the same action, as until the actor's
+        first update, count for neither: no choice was made there), floored at 0 (with
+        ``margin_floor="bc-gap"``, at BC's mean gap if that is larger); it stays as it was while either has
+        fewer than ``min_steps`` steps in the window.
         ``margin_record`` (logged as ``proposals/*``) keeps ``margin``, ``gap_actor``, ``gap_bc`` and
         ``actor_share``, the share of those steps where the actor's proposal acted.
 
@@ -1105,7 +1113,7 @@ class KOIDDPG(DDPG):
         row = replay_buffer.pos
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         if self.proposal_margin == "calibrated":
-            # -1: the action came from elsewhere (random warm-up); else 1 where BC's proposal acted.
+            # -1: no choice (random warm-up, or the two proposals were the same); else 1 where BC's proposal acted.
             self.bc_chosen[row] = -1 if self._last_choice is None else self._last_choice
         if self.learned_reward is not None:
             self._reward_finished_episodes(replay_buffer)

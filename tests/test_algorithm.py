@@ -691,10 +691,16 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
                     bc_proposals=True, proposal_margin="calibrated", proposal_margin_episodes=5,
                     learning_starts=10_000, batch_size=16, buffer_size=2000, seed=0, **shapes)
-    model.learn(100)  # five episodes, no update: the critic and both policies are fixed
+    model.learn(40)  # no update: the actor is still BC's copy, so its proposal is BC's and no choice is made
     buffer = model.replay_buffer
+    copied = buffer.pos
+    assert copied == 40 and (model.bc_chosen[:copied, 0] == -1).all()
+    with th.no_grad():  # the actor leaves BC's copy, as at its first update; the critic and both policies stay fixed
+        model.actor.mu[0].bias.add_(0.5)
+    model.learn(100, reset_num_timesteps=False)  # five more episodes
     episodes = buffer.recent_episodes(5)
     rows = np.concatenate([e.rows for e in episodes])
+    assert rows.min() >= copied
     columns = np.zeros(len(rows), dtype=np.int64)
     observations = th.as_tensor(buffer.observations[rows, 0], dtype=th.float32)
     with th.no_grad():  # each step recorded which proposal acted: the one with the larger Q
@@ -716,11 +722,16 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
     assert min(actor.sum(), (~actor).sum()) >= 30
     assert model.calibrate_proposal_margin(min_steps=30) == pytest.approx(expected, abs=1e-5)
     assert model.margin_record["actor_share"] == pytest.approx(float(actor.mean()))
+    assert model.margin_record["gap_bc"] == pytest.approx(-float(returns[~actor].mean()), abs=1e-5)
     model.margin_floor = "bc-gap"  # the margin at least the critic's overrating of BC's own steps
-    gap_bc = -float(returns[~actor].mean())
-    assert gap_bc > expected + 0.5 and model.margin_record["gap_bc"] == pytest.approx(gap_bc, abs=1e-5)
-    assert model.calibrate_proposal_margin(min_steps=30) == pytest.approx(gap_bc, abs=1e-5)
+    with th.no_grad():  # Q = 100 everywhere: every step overrated, BC's by more than the actor's excess
+        model.critic.q_networks[0][0].bias.fill_(100.0)
+    floored, record = model.calibrate_proposal_margin(min_steps=30), model.margin_record
+    assert record["gap_bc"] > record["gap_actor"] - record["gap_bc"] + 0.5 and floored == record["gap_bc"]
     model.margin_floor = "none"
+    assert model.calibrate_proposal_margin(min_steps=30) == max(0.0, record["gap_actor"] - record["gap_bc"])
+    with th.no_grad():
+        model.critic.q_networks[0][0].bias.zero_()
     assert model.calibrate_proposal_margin(min_steps=30) == pytest.approx(expected, abs=1e-5)
     with th.no_grad():  # Q(s, a) = 50 a: the actor's steps (the larger actions) rated above BC's
         model.critic.q_networks[0][0].weight[0, 4] = 50.0
