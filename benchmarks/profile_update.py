@@ -1,16 +1,21 @@
 """Where the time of one training step goes, fp32 against bf16, beside a minimal plain-torch update.
 
-    python benchmarks/profile_update.py                 # 256-unit layers (the default), one thread
+    python benchmarks/profile_update.py                 # the learner `koi-sb3 train` builds, 256-unit layers
     python benchmarks/profile_update.py --width 1024    # the paper's layers
+    python benchmarks/profile_update.py --learner class-defaults   # KOIDDPG's own defaults (issue 16's runs)
 
-For `KOIDDPG` on Meta-World drawer-open state observations (batch 256, two Q heads, the
-Q-filtered BC term) it times, per update: the whole update, and inside it the matrix products,
-the optimiser steps and everything else (torch.profiler's self CPU time by operator), and the
-replay sampling; per env step: the simulator, the policy's inference and the episode-end OT
-reward (spread over the episode's steps). The plain-torch reference is the same networks and
-batch with a DDPG update and nothing else: the floor the library's update is measured against.
-fp32 and bf16 alternate in one process, so their ratio is measured under the same load.
-Writes docs/results/profile_update_WIDTH.json and prints a table.
+On Meta-World drawer-open state observations (batch 256, two Q heads, the Q-filtered BC term) it
+times, per update: the whole update, and inside it the matrix products, the optimiser steps and
+everything else (torch.profiler's self CPU time by operator), and the replay sampling; per env
+step: the simulator, the policy's inference and the episode-end OT reward (spread over the
+episode's steps). ``--learner train`` (the default) profiles the model `koi-sb3 train` builds
+from `TrainConfig`'s defaults (relative policy inputs, BC proposals, a LayerNorm critic, half of
+each batch from the demo); ``class-defaults`` profiles `KOIDDPG`'s constructor defaults on the
+39-value observations, as issue 16 measured. The plain-torch reference is plain MLPs of the same
+widths on the same inputs with a DDPG update and nothing else: the floor the library's update is
+measured against. fp32 and bf16 alternate in one process, so their ratio is measured under the
+same load. Writes docs/results/profile_update_WIDTH.json (``class-defaults``) or
+profile_update_train_WIDTH.json (or NAME.json with ``--name``) and prints a table.
 """
 
 from __future__ import annotations
@@ -66,7 +71,11 @@ def profile_shares(function: Any, repeats: int) -> dict[str, float]:
     return shares
 
 
-def build(width: int, precision: str) -> tuple[Any, Any, Any]:
+def build(learner: str, width: int, precision: str) -> tuple[Any, Any, Any]:
+    """``(model, learner_env, reward_env)``: the model acts on ``learner_env``; ``reward_env`` is the
+    :class:`KOIRewardWrapper` (full observations) whose steps and OT reward are timed."""
+    if learner == "train":
+        return build_train_learner(width, precision)
     from koi_sb3 import KOIDDPG, KOIRewardWrapper
     from koi_sb3.features import RelativeMetaWorldFeatures
     from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
@@ -79,7 +88,28 @@ def build(width: int, precision: str) -> tuple[Any, Any, Any]:
                     precision=precision, policy_kwargs={"net_arch": [width, width]})  # type: ignore[arg-type]
     model.pretrain_bc(steps=10)
     model.learn(1200)  # fills the buffer past learning_starts
-    return model, env, demo
+    return model, env, env
+
+
+def build_train_learner(width: int, precision: str) -> tuple[Any, Any, Any]:
+    """The model of `koi-sb3 train --task drawer-open-v3 --set net_arch=[WIDTH,WIDTH]`, 1,000 seed steps."""
+    import tempfile
+
+    from koi_sb3.config import TrainConfig
+    from koi_sb3.pipeline import build_model, build_reward_env, collect_demos, key_states_for, learner_env
+
+    # learning_starts only decides when updates begin: 1,000 fill the buffer sooner than the preset's 6,000.
+    config = TrainConfig(task="drawer-open-v3", net_arch=(width, width), precision=precision,  # type: ignore[arg-type]
+                         learning_starts=1000, seed=0)
+    with tempfile.TemporaryDirectory() as folder:
+        demos = collect_demos(config, Path(folder) / "demos.npz")
+    key_states = key_states_for(config, demos)
+    reward_env = build_reward_env(config, demos, key_states)
+    env = learner_env(config, reward_env)
+    model = build_model(config, env, demos, key_states)
+    model.pretrain_bc(steps=10)
+    model.learn(1200)
+    return model, env, reward_env
 
 
 class PlainDDPG:
@@ -127,10 +157,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--width", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=60)
+    parser.add_argument("--learner", choices=("train", "class-defaults"), default="train",
+                        help="the model `koi-sb3 train` builds, or KOIDDPG's constructor defaults")
+    parser.add_argument("--name", default="", help="results file name in docs/results (default: by learner and width)")
     args = parser.parse_args()
     th.set_num_threads(1)
-    model, env, _ = build(args.width, "fp32")
-    plain = PlainDDPG(39, 4, args.width)
+    model, env, reward_env = build(args.learner, args.width, "fp32")
+    plain = PlainDDPG(int(np.prod(model.observation_space.shape)), 4, args.width)
     observation = env.reset()[0]
     rows: dict[str, dict[str, float]] = {}
     for _ in range(2):  # alternate fp32 and bf16 twice under the same load; keep the faster of each
@@ -148,28 +181,31 @@ def main() -> None:
                          args.repeats)
 
     def env_step() -> None:
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        _, _, terminated, truncated, _ = reward_env.step(reward_env.action_space.sample())
         if terminated or truncated:
-            env.reset()
+            reward_env.reset()
 
-    env.reset()
+    reward_env.reset()
     env_step_ms = median_ms(env_step, 300)
     inference = median_ms(lambda: model.predict(observation, deterministic=False), 300)
-    episode = [env.reset()[0]] + [env.step(env.action_space.sample())[0] for _ in range(140)]
-    ot_episode = median_ms(lambda: env.episode_rewards(np.asarray(episode)), 20)
+    episode = [reward_env.reset()[0]] + [reward_env.step(reward_env.action_space.sample())[0] for _ in range(140)]
+    ot_episode = median_ms(lambda: reward_env.episode_rewards(np.asarray(episode)), 20)
     flags = sorted(read_cpu_flags() & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx_vnni"})
     payload = {
-        "command": f"python benchmarks/profile_update.py --width {args.width}",
-        "machine": machine(), "cpu_flags": flags, "torch": th.__version__, "threads": 1, "width": args.width,
+        "command": f"python benchmarks/profile_update.py --width {args.width} --learner {args.learner}"
+                   + (f" --name {args.name}" if args.name else ""),
+        "learner": args.learner, "machine": machine(), "cpu_flags": flags, "torch": th.__version__, "threads": 1,
+        "width": args.width,
         "date": time.strftime("%Y-%m-%d"), "per_update": rows,
         "bf16_speedup_update": rows["fp32"]["update_ms"] / rows["bf16"]["update_ms"],
         "bf16_speedup_plain_torch": rows["fp32"]["plain_torch_update_ms"] / rows["bf16"]["plain_torch_update_ms"],
         "per_env_step_ms": {"replay_sampling_per_update": sampling, "env_step": env_step_ms,
                             "policy_inference": inference, "ot_reward_per_step": ot_episode / len(episode)},
     }
-    out = REPO / "docs" / "results" / f"profile_update_{args.width}.json"
+    stem = "profile_update" if args.learner == "class-defaults" else "profile_update_train"
+    out = REPO / "docs" / "results" / f"{args.name or f'{stem}_{args.width}'}.json"
     out.write_text(json.dumps(payload, indent=1) + "\n")
-    print(f"width {args.width}, one thread, {payload['machine']} ({', '.join(flags)})")
+    print(f"{args.learner} learner, width {args.width}, one thread, {payload['machine']} ({', '.join(flags)})")
     print(f"{'ms per update':28s} {'fp32':>8s} {'bf16':>8s}")
     for key in rows["fp32"]:
         print(f"{key:28s} {rows['fp32'][key]:8.2f} {rows['bf16'][key]:8.2f}")
