@@ -27,3 +27,29 @@ def test_sample_efficiency_set_wins_over_the_grid_settings_and_refuses_its_own_f
     assert script.grid_runs(args, {})[0].config.checkpoint_every == 5000  # a quarter of the budget otherwise
     with pytest.raises(SystemExit):
         script.parse_overrides(parser, ["seed=3"])
+
+
+def write_run(run_dir: Path, margins: list[str], share: str, returns: str) -> Path:
+    """A run directory in koi-sb3 train's layout: logs/from_step_0/progress.csv and evaluations.csv."""
+    (run_dir / "logs" / "from_step_0").mkdir(parents=True)
+    lines = ["bc/loss,bc/step,time/fps,time/total_timesteps,proposals/margin,proposals/actor_share",
+             "0.5,100,,,,"]
+    lines += [f",,{90 + k},{600 * (k + 1)},{margin},{share}" for k, margin in enumerate(margins)]
+    (run_dir / "logs" / "from_step_0" / "progress.csv").write_text("\n".join(lines) + "\n")
+    (run_dir / "evaluations.csv").write_text(f"step,success_rate,mean_return,episodes\n0,1.0,{returns},50\n")
+    return run_dir
+
+
+def test_same_run_tells_a_changed_value_from_wall_clock_and_ignored_keys(tmp_path):
+    script = load_script("same_run")
+    a = write_run(tmp_path / "a", ["0.0", "0.0", "1.5"], "0.9", "2258.28163570562")
+    b = write_run(tmp_path / "b", ["0.0", "0.0", "1.25"], "0.8", "2258.28163570562")  # other fps too
+    through_two = script.compare_runs(a, b, 1200, {"proposals/actor_share"})
+    assert through_two["same"] and through_two["rows_compared"] == 4  # bc 100, steps 600 and 1200, eval 0
+    assert sorted(through_two["ignored_differences"]) == ["step 1200", "step 600"]
+    assert script.compare_runs(a, b, 1200, set())["differing"] == {
+        "step 600": ["proposals/actor_share"], "step 1200": ["proposals/actor_share"]}
+    through_three = script.compare_runs(a, b, 1800, {"proposals/actor_share"})
+    assert not through_three["same"] and through_three["differing"] == {"step 1800": ["proposals/margin"]}
+    c = write_run(tmp_path / "c", ["0.0", "0.0", "1.5"], "0.9", "2258.2816357056")  # one digit less of a return
+    assert script.compare_runs(a, c, 1800, set())["differing"] == {"eval 0": ["mean_return"]}
