@@ -1,6 +1,9 @@
 """The benchmark scripts' own logic (their runs are benchmarks, not tests)."""
 
+import ast
 import importlib.util
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -53,3 +56,21 @@ def test_same_run_tells_a_changed_value_from_wall_clock_and_ignored_keys(tmp_pat
     assert not through_three["same"] and through_three["differing"] == {"step 1800": ["proposals/margin"]}
     c = write_run(tmp_path / "c", ["0.0", "0.0", "1.5"], "0.9", "2258.2816357056")  # one digit less of a return
     assert script.compare_runs(a, c, 1800, set())["differing"] == {"eval 0": ["mean_return"]}
+
+
+def test_torch_threads_runs_each_setting_in_its_own_environment_and_cleans_up(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(SCRIPTS))  # the script imports its neighbour cost.py, as when run from there
+    script = load_script("torch_threads")
+    record = tmp_path / "seen.txt"
+    probe = ("import os, sys; from pathlib import Path; out = Path(sys.argv[sys.argv.index('--out') + 1]); "
+             "out.mkdir(); Path(sys.argv[1]).write_text(repr((sys.argv[2:4], os.environ.get('OMP_WAIT_POLICY'), "
+             "os.environ.get('OMP_NUM_THREADS'), str(out))))")
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the user's one-thread setting must not reach the default setting
+    seconds = script.timed_run([sys.executable, "-c", probe, str(record)], 0, "PASSIVE")
+    settings, policy, threads, run_dir = ast.literal_eval(record.read_text())
+    assert seconds > 0 and settings == ["--set", "torch_threads=0"] and (policy, threads) == ("PASSIVE", None)
+    assert not Path(run_dir).exists()  # each run's directory is removed after it is timed
+    script.timed_run([sys.executable, "-c", probe, str(record)], 1, None)
+    assert ast.literal_eval(record.read_text())[:3] == (["--set", "torch_threads=1"], None, None)
+    with pytest.raises(subprocess.CalledProcessError):
+        script.timed_run([sys.executable, "-c", "raise SystemExit(3)"], 1, None)

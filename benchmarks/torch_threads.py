@@ -1,0 +1,106 @@
+"""Torch's CPU threads, alone and beside other work: wall time of one `koi-sb3 train` command per setting.
+
+Each setting runs the same BC command (`--method bc --steps 0`: demo, BC pretraining, one
+evaluation episode) in a fresh run directory, on idle cores and beside a one-thread busy
+process (the stand-in for a second training run on the other core), the settings
+interleaved so that drift in the machine's speed falls on all of them alike.
+
+    python benchmarks/torch_threads.py --bc-steps 3000 --repeats 2
+
+Settings: torch's default threads (`torch_threads=0`), the default with
+OMP_WAIT_POLICY=PASSIVE (OpenMP threads sleep instead of spinning between parallel
+regions) and `torch_threads=1`. Results: docs/results/NAME.json; a table printed last
+(median seconds, and each one's ratio to the one-thread setting in the same condition).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from cost import machine  # benchmarks/ is the script's folder
+
+REPO = Path(__file__).resolve().parents[1]
+SETTINGS = {  # label: (torch_threads, OMP_WAIT_POLICY or None for the user's environment as it is)
+    "default": (0, None),
+    "default, OMP_WAIT_POLICY=PASSIVE": (0, "PASSIVE"),
+    "torch_threads=1": (1, None),
+}
+NEIGHBOUR = "import torch\ntorch.set_num_threads(1)\nx = torch.randn(256, 256)\nwhile True:\n    x @ x\n"
+
+
+def cpu_flags() -> str:
+    """The CPU flags that decide torch's CPU kernels (AVX-512 and its bf16/VNNI parts, AMX)."""
+    text = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    chosen = sorted(f for f in set(flags) if f.startswith(("avx512", "amx", "avx_vnni")))
+    return " ".join(chosen) or "none of avx512, amx, avx_vnni"
+
+
+def timed_run(command: list[str], torch_threads: int, wait_policy: str | None) -> float:
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
+    env.setdefault("MUJOCO_GL", "egl")
+    if wait_policy is not None:
+        env["OMP_WAIT_POLICY"] = wait_policy
+    run_dir = Path(tempfile.mkdtemp(prefix="koi_threads_"))
+    shutil.rmtree(run_dir)  # train wants a directory it creates itself
+    try:
+        start = time.perf_counter()
+        subprocess.run([*command, "--set", f"torch_threads={torch_threads}", "--out", str(run_dir)], env=env,
+                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        return time.perf_counter() - start
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", default="door-unlock-v3")
+    parser.add_argument("--bc-steps", type=int, default=3000)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--name", default="torch_threads")
+    args = parser.parse_args()
+    if args.repeats < 1 or args.bc_steps < 1:
+        parser.error(f"--repeats and --bc-steps must be at least 1, got {args.repeats} and {args.bc_steps}")
+    koi = shutil.which("koi-sb3") or parser.error("koi-sb3 is not on PATH: install the package (pip install -e .)")
+    command = [koi, "train", "--task", args.task, "--method", "bc", "--bc-steps", str(args.bc_steps),
+               "--steps", "0", "--eval-episodes", "1"]
+    seconds: dict[str, dict[str, list[float]]] = {c: {s: [] for s in SETTINGS} for c in ("idle", "beside a busy core")}
+    start = time.perf_counter()
+    for condition, times in seconds.items():
+        neighbour = None
+        if condition != "idle":
+            neighbour = subprocess.Popen([sys.executable, "-c", NEIGHBOUR], env={**os.environ, "OMP_NUM_THREADS": "1"})
+        try:
+            for _ in range(args.repeats):
+                for label, (threads, policy) in SETTINGS.items():
+                    times[label].append(round(timed_run(command, threads, policy), 1))
+                    print(f"{condition:20s} {label:34s} {times[label][-1]:7.1f} s", flush=True)
+        finally:
+            if neighbour is not None:
+                neighbour.kill()
+                neighbour.wait()
+    medians = {c: {s: statistics.median(v) for s, v in times.items()} for c, times in seconds.items()}
+    out = REPO / "docs" / "results" / f"{args.name}.json"
+    record = {"command": "python benchmarks/torch_threads.py " + " ".join(sys.argv[1:]), "machine": machine(),
+              "cpu_flags": cpu_flags(), "date": time.strftime("%Y-%m-%d"),
+              "wall_seconds": round(time.perf_counter() - start), "train_command": " ".join(command[1:]),
+              "seconds": seconds, "median_seconds": medians}
+    out.write_text(json.dumps(record, indent=1) + "\n")
+    print(f"\n{'condition':20s} {'setting':34s} {'median s':>9s} {'/ one thread':>13s}")
+    for condition, row in medians.items():
+        for label, value in row.items():
+            print(f"{condition:20s} {label:34s} {value:9.1f} {value / row['torch_threads=1']:13.2f}")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
