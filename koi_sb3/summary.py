@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PAPER_TASKS", "TaskVerdict", "criteria_table", "format_steps", "judge_criteria", "pool_records",
-           "report_steps_for", "steps_to", "summarise_runs"]
+__all__ = ["PAPER_TASKS", "TaskVerdict", "compare_on_shared_seeds", "criteria_table", "format_steps",
+           "judge_criteria", "pool_records", "report_steps_for", "steps_to", "summarise_runs"]
 
 PAPER_TASKS = ("bin-picking-v3", "button-press-topdown-v3", "door-open-v3", "door-unlock-v3", "drawer-close-v3",
                "drawer-open-v3")
@@ -45,6 +45,8 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
                    ) -> list[dict[str, Any]]:
     """One record per ``(task, label)``: success at ``report_steps`` and over all evaluations (mean, std over
     seeds), steps to 50% and 80% per seed, and the BC level, largest fall below it and final minus it per seed.
+    ``seed_ids`` (each run's config.json ``seed``, None where it has none) and ``mean_success_per_seed`` let
+    two records be compared on the seeds both have (:func:`judge_criteria`).
 
     Runs with no evaluation yet are left out. A run shorter than a report step repeats its last evaluation there
     (``last_step`` says how far each got).
@@ -53,13 +55,14 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
 
     results = []
     for (task, label), run_dirs in sorted(groups.items()):
-        runs = []
+        runs, seed_ids = [], []
         for run_dir in run_dirs:
             if not (Path(run_dir) / "evaluations.csv").is_file():
                 continue
-            _, steps, success = read_run(Path(run_dir))
+            config, steps, success = read_run(Path(run_dir))
             if len(steps):
                 runs.append((steps, success))
+                seed_ids.append(config.get("seed"))
         if not runs:
             continue
         at = {}
@@ -75,6 +78,7 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
         results.append({
             "task": task, "method": label, "seeds": len(runs), "success_at": at,
             "mean_success": {"mean": float(np.mean(per_seed_mean)), "std": float(np.std(per_seed_mean))},
+            "seed_ids": seed_ids, "mean_success_per_seed": per_seed_mean,
             "steps_to_50": [steps_to(s, v, 0.5) for s, v in runs],
             "steps_to_80": [steps_to(s, v, 0.8) for s, v in runs],
             "last_step": [int(s[-1]) for s, _ in runs], "bc_success": bc_level,
@@ -137,7 +141,8 @@ class TaskVerdict:
     ``final_at_least_bc``: KOI's final success, mean over seeds, is at least BC's (the step-0 evaluation).
     ``no_collapse``: no evaluation of any KOI seed after step 0 falls more than ``max_fall`` below its BC.
     ``reaches_target``: KOI's final success, mean over seeds, is at least ``target``.
-    ``ahead_of_rot``: KOI's mean success over all evaluations (mean over seeds) is above ROT's.
+    ``ahead_of_rot``: KOI's mean success over all evaluations (mean over seeds) is above ROT's, both means
+    taken over the seeds both have (``rot_comparison`` says which, and the two means).
     """
 
     task: str
@@ -149,11 +154,46 @@ class TaskVerdict:
     ahead_of_rot: bool | None
     max_fall: float = 0.20
     target: float = 0.80
+    rot_comparison: str = "not run"
 
 
 def _final_success(record: Mapping[str, Any]) -> list[float | None]:
     return [None if b is None or d is None else b + d
             for b, d in zip(record["bc_success"], record["final_minus_bc"], strict=True)]
+
+
+def compare_on_shared_seeds(koi: Mapping[str, Any], rot: Mapping[str, Any]) -> tuple[bool | None, str]:
+    """Whether KOI's mean success over all evaluations is above ROT's on the seeds both records have, and a
+    line saying what was compared.
+
+    Records with ``seed_ids`` for every seed are compared on the seeds they share; records without them
+    (results files written before seed ids were kept) only when both have as many seeds, taken to be the
+    same ones (the grid runs seeds 0, 1, ...); otherwise the verdict is None.
+
+    Example:
+        >>> koi = {"seeds": 3, "seed_ids": [0, 1, 2], "mean_success_per_seed": [0.4, 0.3, 0.6]}
+        >>> rot = {"seeds": 2, "seed_ids": [0, 1], "mean_success_per_seed": [0.3, 0.3]}
+        >>> compare_on_shared_seeds(koi, rot)
+        (True, '0.35 against 0.30 (seeds 0, 1)')
+    """
+    koi_ids, rot_ids = koi.get("seed_ids") or [], rot.get("seed_ids") or []
+    koi_means, rot_means = koi.get("mean_success_per_seed") or [], rot.get("mean_success_per_seed") or []
+    complete = all(len(ids) == record["seeds"] and None not in ids and len(means) == record["seeds"]
+                   and None not in means
+                   for ids, means, record in ((koi_ids, koi_means, koi), (rot_ids, rot_means, rot)))
+    if complete:
+        shared = sorted(set(koi_ids) & set(rot_ids))
+        if not shared:
+            return None, f"not judged: no seed in common (KOI {sorted(koi_ids)}, ROT {sorted(rot_ids)})"
+        koi_mean = float(np.mean([m for i, m in zip(koi_ids, koi_means, strict=True) if i in shared]))
+        rot_mean = float(np.mean([m for i, m in zip(rot_ids, rot_means, strict=True) if i in shared]))
+        seeds = ", ".join(str(i) for i in shared)
+        return koi_mean > rot_mean, f"{koi_mean:.2f} against {rot_mean:.2f} (seeds {seeds})"
+    koi_mean, rot_mean = koi["mean_success"]["mean"], rot["mean_success"]["mean"]
+    if koi["seeds"] != rot["seeds"]:
+        return None, (f"not judged: KOI {koi_mean:.2f} over {koi['seeds']} seeds, ROT {rot_mean:.2f} over "
+                      f"{rot['seeds']}, seed ids not all recorded")
+    return bool(koi_mean > rot_mean), f"{koi_mean:.2f} against {rot_mean:.2f} ({koi['seeds']} seeds each)"
 
 
 def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_label: str,
@@ -183,6 +223,7 @@ def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_lab
     for task in tasks:
         koi, rot = chosen.get((task, koi_label)), chosen.get((task, rot_label))
         final_at_least_bc = no_collapse = reaches_target = ahead = None
+        comparison = "not run"
         if koi is not None and "bc_success" in koi:
             finals, bcs = _final_success(koi), koi["bc_success"]
             if None not in finals and None not in bcs:
@@ -192,9 +233,9 @@ def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_lab
             drops = [d for d in koi["worst_drop_below_bc"] if d is not None]
             no_collapse = bool(max(drops) <= max_fall + 1e-9) if drops else None
         if koi is not None and rot is not None:
-            ahead = bool(koi["mean_success"]["mean"] > rot["mean_success"]["mean"])
+            ahead, comparison = compare_on_shared_seeds(koi, rot)
         verdicts.append(TaskVerdict(task, koi, rot, final_at_least_bc, no_collapse, reaches_target, ahead,
-                                    max_fall, target))
+                                    max_fall, target, comparison))
     return verdicts
 
 
@@ -234,8 +275,8 @@ def criteria_table(verdicts: Sequence[TaskVerdict]) -> str:
             cells["no fall"].append(f"{mark(v.no_collapse)}: {seeds(koi['worst_drop_below_bc'], True)}")
             cells["target"].append(f"{mark(v.reaches_target)}: {seeds(finals)}")
         cells["rot"].append("not run" if koi is None or rot is None else
-                            f"{mark(v.ahead_of_rot)}: {koi['mean_success']['mean']:.2f} against "
-                            f"{rot['mean_success']['mean']:.2f}")
+                            v.rot_comparison if v.ahead_of_rot is None else
+                            f"{mark(v.ahead_of_rot)}: {v.rot_comparison}")
     names = {"seeds (KOI / ROT)": ("seeds (KOI / ROT)", None),
              "final >= BC": ("KOI's final success (mean over seeds) at least BC's; per seed final - BC",
                              [v.final_at_least_bc for v in verdicts]),
@@ -243,7 +284,7 @@ def criteria_table(verdicts: Sequence[TaskVerdict]) -> str:
                          [v.no_collapse for v in verdicts]),
              "target": (f">= {target:.0%} success at the end (mean over seeds); per seed final",
                         [v.reaches_target for v in verdicts]),
-             "rot": ("KOI ahead of ROT in mean success over all evaluations (means over seeds)",
+             "rot": ("KOI ahead of ROT in mean success over all evaluations (means over the seeds both have)",
                      [v.ahead_of_rot for v in verdicts])}
     for key, (name, values) in names.items():
         rows.append(f"| {name} | " + " | ".join(cells[key]) + f" | {'' if values is None else count(values)} |")

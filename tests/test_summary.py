@@ -11,7 +11,7 @@ from koi_sb3.summary import criteria_table, judge_criteria, pool_records, summar
 def write_run(root: Path, task: str, label: str, seed: int, success: list[float]) -> Path:
     run = root / task / label / f"seed{seed}"
     run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"task": task, "method": label.split("[")[0]}))
+    (run / "config.json").write_text(json.dumps({"task": task, "method": label.split("[")[0], "seed": seed}))
     rows = "".join(f"{10000 * i},{s},0.0,50\n" for i, s in enumerate(success))
     (run / "evaluations.csv").write_text("step,success_rate,mean_return,episodes\n" + rows)
     return run
@@ -40,6 +40,23 @@ def test_criteria_follow_the_per_seed_curves(tmp_path: Path) -> None:
     assert "**not met**: +0.30, +0.10" in table  # the per-seed falls the verdict was judged on
     assert table.splitlines()[-1].endswith("| 1 of 2 |")  # ahead of ROT: judged on the two tasks with both
     assert "not run" in table
+
+
+def test_ahead_of_rot_is_judged_on_the_seeds_both_have(tmp_path: Path) -> None:
+    koi = summarise(tmp_path / "koi", {("bin-picking-v3", "koi"): [[0.0, 0.4], [0.0, 0.2], [0.0, 1.0]]})
+    rot = summarise(tmp_path / "rot", {("bin-picking-v3", "rot"): [[0.0, 0.5], [0.0, 0.3]]})
+    assert koi[0]["seed_ids"] == [0, 1, 2] and koi[0]["mean_success_per_seed"] == [0.2, 0.1, 0.5]
+    verdict, = judge_criteria(koi + rot, "koi", "rot", tasks=["bin-picking-v3"])
+    # over all seeds KOI (0.27) would be ahead of ROT (0.20); on seeds 0 and 1 it is behind (0.15 against 0.20)
+    assert verdict.ahead_of_rot is False and verdict.rot_comparison == "0.15 against 0.20 (seeds 0, 1)"
+    assert "**not met**: 0.15 against 0.20 (seeds 0, 1)" in criteria_table([verdict])
+    old = [{key: value for key, value in record.items() if key not in ("seed_ids", "mean_success_per_seed")}
+           for record in koi + rot]  # a results file from before seed ids were kept
+    verdict, = judge_criteria(old, "koi", "rot", tasks=["bin-picking-v3"])
+    assert verdict.ahead_of_rot is None and verdict.rot_comparison.startswith("not judged: KOI 0.27 over 3 seeds")
+    assert "| 0 of 0 |" in criteria_table([verdict]).splitlines()[-1]
+    verdict, = judge_criteria([{**old[0], "method": "rot"}, old[0]], "koi", "rot", tasks=["bin-picking-v3"])
+    assert verdict.ahead_of_rot is False and verdict.rot_comparison == "0.27 against 0.27 (3 seeds each)"
 
 
 def test_the_record_with_most_seeds_is_judged(tmp_path: Path) -> None:
