@@ -7,9 +7,12 @@ interleaved so that drift in the machine's speed falls on all of them alike.
 
     python benchmarks/torch_threads.py --bc-steps 3000 --repeats 2
 
-Settings: torch's default threads (`torch_threads=0`), the default with
-OMP_WAIT_POLICY=PASSIVE (OpenMP threads sleep instead of spinning between parallel
-regions) and `torch_threads=1`. Results: docs/results/NAME.json; a table printed last
+Settings: torch's default threads (`torch_threads=0`) with OpenMP's default wait policy
+(`OMP_WAIT_POLICY` empty, which the CLI reads as unset: threads spin a while between parallel
+regions), the same with OMP_WAIT_POLICY=PASSIVE (threads sleep; what the CLI sets when the
+variable is unset) and `torch_threads=1`. docs/results/torch_threads.json was written at
+commit d5691e0, before the CLI set PASSIVE, where the first setting was labelled "default"
+and the second "default, OMP_WAIT_POLICY=PASSIVE". Results: docs/results/NAME.json; a table printed last
 (median seconds, and each one's ratio to the one-thread setting in the same condition).
 """
 
@@ -29,9 +32,9 @@ from pathlib import Path
 from cost import machine  # benchmarks/ is the script's folder
 
 REPO = Path(__file__).resolve().parents[1]
-SETTINGS = {  # label: (torch_threads, OMP_WAIT_POLICY or None for the user's environment as it is)
-    "default": (0, None),
-    "default, OMP_WAIT_POLICY=PASSIVE": (0, "PASSIVE"),
+SETTINGS = {  # label: (torch_threads, OMP_WAIT_POLICY, or None to leave it to the CLI)
+    "OpenMP's wait policy": (0, ""),
+    "OMP_WAIT_POLICY=PASSIVE (CLI default)": (0, "PASSIVE"),
     "torch_threads=1": (1, None),
 }
 NEIGHBOUR = "import torch\ntorch.set_num_threads(1)\nx = torch.randn(256, 256)\nwhile True:\n    x @ x\n"
@@ -83,7 +86,7 @@ def main() -> None:
             for _ in range(args.repeats):
                 for label, (threads, policy) in SETTINGS.items():
                     times[label].append(round(timed_run(command, threads, policy), 1))
-                    print(f"{condition:20s} {label:34s} {times[label][-1]:7.1f} s", flush=True)
+                    print(f"{condition:20s} {label:38s} {times[label][-1]:7.1f} s", flush=True)
         finally:
             if neighbour is not None:
                 neighbour.kill()
@@ -95,10 +98,10 @@ def main() -> None:
               "wall_seconds": round(time.perf_counter() - start), "train_command": " ".join(command[1:]),
               "seconds": seconds, "median_seconds": medians}
     out.write_text(json.dumps(record, indent=1) + "\n")
-    print(f"\n{'condition':20s} {'setting':34s} {'median s':>9s} {'/ one thread':>13s}")
+    print(f"\n{'condition':20s} {'setting':38s} {'median s':>9s} {'/ one thread':>13s}")
     for condition, row in medians.items():
         for label, value in row.items():
-            print(f"{condition:20s} {label:34s} {value:9.1f} {value / row['torch_threads=1']:13.2f}")
+            print(f"{condition:20s} {label:38s} {value:9.1f} {value / row['torch_threads=1']:13.2f}")
     print(f"wrote {out}")
 
 

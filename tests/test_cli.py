@@ -359,3 +359,21 @@ def test_an_unknown_bc_weight_mode_is_refused_before_anything_is_written(tmp_pat
     result = invoke("train", "--set", "bc_loss_form=l3", "--out", tmp_path / "run")
     assert result.exit_code == 2 and "bc_loss_form takes one of gaussian-nll, norm; got 'l3'" in result.output
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("given, seen", [(None, "PASSIVE"), ("ACTIVE", "ACTIVE"), ("", None)])
+def test_the_cli_sets_a_passive_openmp_wait_policy_before_torch_loads(given, seen):
+    # OpenMP reads OMP_WAIT_POLICY once, when torch loads it: the CLI must set it before anything imports torch.
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if given is not None:
+        env["OMP_WAIT_POLICY"] = given
+    # `koi-sb3` runs koi_sb3_cli.main, and Python runs the package's __init__ before main's imports
+    code = "import os, sys, koi_sb3_cli; print(repr((os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)))"
+    result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == repr((seen, False))  # set, and torch not yet loaded
+    assert "libgomp" not in result.stderr  # no complaint about an empty value
