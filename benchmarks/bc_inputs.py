@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import tempfile
 import time
@@ -96,7 +97,7 @@ def main() -> None:
                     print(f"{task} {inputs} seed {seed}: {success:.2f}", flush=True)
     elapsed = time.perf_counter() - start
     out = REPO / "docs" / "results" / f"{args.name}.json"
-    out.write_text(json.dumps({"command": "python benchmarks/bc_inputs.py " + " ".join(sys.argv[1:]),
+    out.write_text(json.dumps({"command": "python benchmarks/bc_inputs.py " + shlex.join(sys.argv[1:]),
                                "machine": machine(), "date": time.strftime("%Y-%m-%d"), "seconds": round(elapsed),
                                "bc_steps": args.bc_steps, "episodes": args.episodes, "rows": rows}, indent=1) + "\n")
     print("| task | " + " | ".join(args.inputs) + " |")

@@ -15,6 +15,7 @@ import argparse
 import csv
 import json
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -54,7 +55,7 @@ def main() -> None:
             rows.append({"bc_steps": steps, "seed": seed, "success": success, "demo_mse": demo_mse})
     elapsed = time.perf_counter() - start
     out = REPO / "docs" / "results" / f"{args.name}.json"
-    out.write_text(json.dumps({"command": "python benchmarks/bc_steps.py " + " ".join(sys.argv[1:]),
+    out.write_text(json.dumps({"command": "python benchmarks/bc_steps.py " + shlex.join(sys.argv[1:]),
                                "machine": machine(), "date": time.strftime("%Y-%m-%d"), "seconds": round(elapsed),
                                "task": args.task, "rows": rows}, indent=1) + "\n")
     print(f"{'BC steps':>8s}  {'success per seed':24s} {'demo MSE per seed'}")

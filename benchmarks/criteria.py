@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -50,7 +51,7 @@ def main() -> None:
     print(criteria_table(verdicts))
     met = {name: sum(bool(getattr(v, name)) for v in verdicts)
            for name in ("final_at_least_bc", "no_collapse", "reaches_target", "ahead_of_rot")}
-    print(f"\nCommand: `python {' '.join(sys.argv)}`. Tasks met (of {len(verdicts)}): "
+    print(f"\nCommand: `python {shlex.join(sys.argv)}`. Tasks met (of {len(verdicts)}): "
           + ", ".join(f"{k} {n}" for k, n in met.items()))
 
 

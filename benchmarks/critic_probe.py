@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -128,7 +129,7 @@ def main() -> None:
     records = [probe(run, args.model, args.episodes) for run in args.runs]
     elapsed = time.perf_counter() - start
     out = REPO / "docs" / "results" / f"{args.name}.json"
-    command = "python benchmarks/critic_probe.py " + " ".join(sys.argv[1:])
+    command = "python benchmarks/critic_probe.py " + shlex.join(sys.argv[1:])
     out.write_text(json.dumps({"command": command, "machine": machine(), "date": time.strftime("%Y-%m-%d"),
                                "seconds": round(elapsed), "records": records}, indent=1) + "\n")
     print("| run | policy | success | OT return | Q of actions taken | MC return | Q - MC | actor's share | switches |")

@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import resource
+import shlex
 import subprocess
 import sys
 import time
@@ -139,7 +140,7 @@ def main() -> None:
     sb3_layout = args.buffer_steps * 2 * 9 * 84 * 84  # obs and next_obs, whole stacks, uint8
     flags = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in read_cpu_flags()]
     result: dict[str, Any] = {
-        "machine": machine(), "cpu_flags": flags, "command": "python benchmarks/pixels.py " + " ".join(sys.argv[1:]),
+        "machine": machine(), "cpu_flags": flags, "command": "python benchmarks/pixels.py " + shlex.join(sys.argv[1:]),
         "date": time.strftime("%Y-%m-%d"), "seconds": round(time.perf_counter() - started),
         "env_steps_per_second": {"state": state_rate, "pixels": pixel_rate},
         "training": {**trained, "bare_pixel_env_steps_per_second": pixel_rate,

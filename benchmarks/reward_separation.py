@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 from dataclasses import replace
@@ -114,7 +115,7 @@ def main() -> None:
     start = time.perf_counter()
     records = [separation(run, args.episodes, args.noise, args.policy) for run in args.runs]
     elapsed = time.perf_counter() - start
-    command = "python benchmarks/reward_separation.py " + " ".join(sys.argv[1:])
+    command = "python benchmarks/reward_separation.py " + shlex.join(sys.argv[1:])
     out = REPO / "docs" / "results" / f"{args.name}.json"
     out.write_text(json.dumps({"command": command, "machine": machine(), "date": time.strftime("%Y-%m-%d"),
                                "seconds": round(elapsed), "records": records}, indent=1) + "\n")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -101,7 +102,7 @@ def main() -> None:
             print(f"    {key}: {', '.join(keys[:6])}")
     if args.name:
         out = REPO / "docs" / "results" / f"{args.name}.json"
-        payload = {"command": "python benchmarks/same_run.py " + " ".join(sys.argv[1:]),
+        payload = {"command": "python benchmarks/same_run.py " + shlex.join(sys.argv[1:]),
                    "date": time.strftime("%Y-%m-%d"), "pairs": pairs}
         out.write_text(json.dumps(payload, indent=1) + "\n")
         print(f"wrote {out}")

@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import sys
 import time
 from dataclasses import replace
@@ -132,7 +133,7 @@ def report(run_dirs: list[Path], steps: int, name: str, overrides: dict[str, Any
     figure = REPO / "docs" / "figures" / f"{name}.png"
     plot_learning_curves(run_dirs, figure, figure.with_suffix(".csv"), label_of=lambda d, c: d.parent.name)
     payload = {
-        "command": "python " + " ".join(sys.argv), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "command": "python " + shlex.join(sys.argv), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
         "date": time.strftime("%Y-%m-%d"), "wall_seconds": round(wall), "overrides": {k: str(v) for k, v in
                                                                                      overrides.items()},
         "results": results,

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import statistics
 import subprocess
@@ -93,7 +94,7 @@ def main() -> None:
                 neighbour.wait()
     medians = {c: {s: statistics.median(v) for s, v in times.items()} for c, times in seconds.items()}
     out = REPO / "docs" / "results" / f"{args.name}.json"
-    record = {"command": "python benchmarks/torch_threads.py " + " ".join(sys.argv[1:]), "machine": machine(),
+    record = {"command": "python benchmarks/torch_threads.py " + shlex.join(sys.argv[1:]), "machine": machine(),
               "cpu_flags": cpu_flags(), "date": time.strftime("%Y-%m-%d"),
               "wall_seconds": round(time.perf_counter() - start), "train_command": " ".join(command[1:]),
               "seconds": seconds, "median_seconds": medians}
