@@ -32,6 +32,8 @@ from pathlib import Path
 
 from cost import machine  # benchmarks/ is the script's folder
 
+from koi_sb3.precision import read_cpu_flags
+
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = {  # label: (torch_threads, OMP_WAIT_POLICY, or None to leave it to the CLI)
     "OpenMP's wait policy": (0, ""),
@@ -43,9 +45,7 @@ NEIGHBOUR = "import torch\ntorch.set_num_threads(1)\nx = torch.randn(256, 256)\n
 
 def cpu_flags() -> str:
     """The CPU flags that decide torch's CPU kernels (AVX-512 and its bf16/VNNI parts, AMX)."""
-    text = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
-    chosen = sorted(f for f in set(flags) if f.startswith(("avx512", "amx", "avx_vnni")))
+    chosen = sorted(f for f in read_cpu_flags() if f.startswith(("avx512", "amx", "avx_vnni")))
     return " ".join(chosen) or "none of avx512, amx, avx_vnni"
 
 
