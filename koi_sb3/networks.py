@@ -77,6 +77,13 @@ class KOIPolicy(TD3Policy):
                 critic.add_module(f"qf{index}", new_net)
         return critic
 
+    def set_training_mode(self, mode: bool) -> None:
+        """SB3's, skipped when the actor and critic are already in ``mode``: SB3 calls it before every action,
+        and walking every submodule each time was about a tenth of an acting step's time."""
+        if self.training == mode and self.actor.training == mode and self.critic.training == mode:
+            return
+        super().set_training_mode(mode)
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         return {**super()._get_constructor_parameters(), "critic_layer_norm": self.critic_layer_norm}
 

@@ -767,3 +767,28 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
             KOIDDPG("MlpPolicy", env, bc_proposals=True, **bad, **SMALL)
     with pytest.raises(ValueError, match="needs `bc_proposals=True`"):
         KOIDDPG("MlpPolicy", env, proposal_margin="calibrated", **SMALL)
+
+
+def test_set_training_mode_skips_the_walk_only_when_actor_and_critic_are_already_in_that_mode(cartpole_demo,
+                                                                                            monkeypatch):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
+    walks = []
+    original = th.nn.Module.train
+
+    def train(module, mode=True):
+        if module is model.actor or module is model.critic:
+            walks.append(mode)
+        return original(module, mode)
+
+    monkeypatch.setattr(th.nn.Module, "train", train)
+    model.policy.set_training_mode(True)
+    walks.clear()
+    model.policy.set_training_mode(False)
+    model.policy.set_training_mode(False)
+    assert walks == [False, False]  # the first call walks actor and critic; the second finds them in that mode
+    model.actor.set_training_mode(True)  # as BC pretraining does: the actor alone
+    walks.clear()
+    model.policy.set_training_mode(False)
+    assert walks == [False, False] and not any(m.training for m in model.actor.modules())
+    model.policy.set_training_mode(True)
+    assert model.policy.training and all(m.training for m in [*model.actor.modules(), *model.critic.modules()])
