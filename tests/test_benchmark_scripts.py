@@ -2,6 +2,7 @@
 
 import ast
 import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -68,9 +69,22 @@ def test_torch_threads_runs_each_setting_in_its_own_environment_and_cleans_up(tm
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the user's one-thread setting must not reach the default setting
     seconds = script.timed_run([sys.executable, "-c", probe, str(record)], 0, "PASSIVE")
     settings, policy, threads, run_dir = ast.literal_eval(record.read_text())
-    assert seconds > 0 and settings == ["--set", "torch_threads=0"] and (policy, threads) == ("PASSIVE", None)
+    assert seconds > 0 and settings == ["--set", f"torch_threads={os.cpu_count()}"]  # 0: a thread per core
+    assert (policy, threads) == ("PASSIVE", None)
     assert not Path(run_dir).exists()  # each run's directory is removed after it is timed
     script.timed_run([sys.executable, "-c", probe, str(record)], 1, None)
     assert ast.literal_eval(record.read_text())[:3] == (["--set", "torch_threads=1"], None, None)
     with pytest.raises(subprocess.CalledProcessError):
         script.timed_run([sys.executable, "-c", "raise SystemExit(3)"], 1, None)
+
+
+def test_torch_threads_parts_child_gets_its_threads_and_wait_policy(monkeypatch):
+    monkeypatch.syspath_prepend(str(SCRIPTS))
+    script = load_script("torch_threads")
+    monkeypatch.setattr(script, "PARTS_CHILD", "import os, sys; print('noise'); print(repr({'threads': "
+                        "float(sys.argv[1]), 'repeats': float(sys.argv[2]), 'passive': "
+                        "float(os.environ.get('OMP_WAIT_POLICY') == 'PASSIVE')}))")
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")  # the user's policy must not reach a setting that names none
+    assert script.timed_parts(1, None, 2) == {"threads": 1.0, "repeats": 2.0, "passive": 0.0}
+    assert script.timed_parts(0, "PASSIVE", 1)["threads"] == float(os.cpu_count() or 1)
+    assert script.timed_parts(0, "PASSIVE", 1)["passive"] == 1.0
