@@ -273,7 +273,9 @@ class TrainConfig:
     device: str = "auto"
     """Torch device of the networks: auto (CUDA when there is one) | cpu | cuda | cuda:N."""
     torch_threads: int = 0
-    """Torch CPU threads; 0 keeps torch's default (use 1 per process for parallel runs)."""
+    """Torch CPU threads; 0 (auto): one for state observations (their small networks lose more to a second
+    thread's waits than they gain; docs/benchmarks.md, "What the code costs"), torch's default (a thread per core)
+    for pixels; config.json's resolved_torch_threads says which ran. Use 1 per process for parallel runs."""
     eval_every: int = 5000
     """Env steps between evaluations (the public code: 10,000 frames)."""
     eval_episodes: int = 50
@@ -331,10 +333,21 @@ class TrainConfig:
             raise ValueError("semantic=manual needs `semantic_indices` (0-based, one per subgoal)")
         for name in ("steps", "bc_steps", "eval_every", "eval_episodes", "checkpoint_every", "num_demos",
                      "batch_size", "buffer_size", "train_freq", "n_steps", "action_repeat",
-                     "gradient_steps", "frame_stack", "image_size", "reward_refresh_steps"):
-            minimum = 0 if name in ("steps", "bc_steps") else 1
+                     "gradient_steps", "frame_stack", "image_size", "reward_refresh_steps", "torch_threads"):
+            minimum = 0 if name in ("steps", "bc_steps", "torch_threads") else 1
             if getattr(self, name) < minimum:
                 raise ValueError(f"`{name}` must be >= {minimum}, got {getattr(self, name)}")
+
+    def torch_thread_count(self) -> int | None:
+        """The threads to give torch, or None to keep its default (``torch_threads`` 0 with pixels).
+
+        Example:
+            >>> TrainConfig().torch_thread_count(), TrainConfig(obs="pixels").torch_thread_count()
+            (1, None)
+        """
+        if self.torch_threads > 0:
+            return self.torch_threads
+        return 1 if self.obs == "state" else None
 
     def key_state_recipe(self) -> tuple[str | None, MotionSource]:
         """(semantic source or None for the uniform marginal, motion source) for this method."""

@@ -287,10 +287,11 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
     if resume:
         config = _config_to_resume(run_dir, steps)
         resume = (run_dir / STATE).is_file()  # one that never reached a checkpoint starts with its own config
-    if config.torch_threads > 0:
+    threads = config.torch_thread_count()
+    if threads is not None:
         import torch
 
-        torch.set_num_threads(config.torch_threads)
+        torch.set_num_threads(threads)
     demos, key_states = _load_run_inputs(run_dir, config) if resume else _start_run(run_dir, config)
     env = build_training_env(config, demos, key_states, read_state(run_dir).get("reward_scale"))
     with contextlib.closing(env):  # a rendering env holds a GL context: release it before exit

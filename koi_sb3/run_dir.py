@@ -66,6 +66,7 @@ def run_metadata() -> dict[str, Any]:
 
 def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
     """The config JSON that config.json stores (and `--dry-run` prints, with ``extra`` entries)."""
+    import torch
     from stable_baselines3.common.utils import get_device
 
     from koi_sb3.precision import resolve_precision
@@ -75,7 +76,8 @@ def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
     layer_norm, demo_fraction = get_suite(config.suite).critic_pieces(config)
     return dumps(config, **run_metadata(), resolved_device=str(device),
                  resolved_precision=resolve_precision(config.precision, device),
-                 resolved_critic_layer_norm=layer_norm, resolved_demo_batch_fraction=demo_fraction, **extra)
+                 resolved_critic_layer_norm=layer_norm, resolved_demo_batch_fraction=demo_fraction,
+                 resolved_torch_threads=config.torch_thread_count() or torch.get_num_threads(), **extra)
 
 
 def write_config(run_dir: Path, config: TrainConfig) -> None:

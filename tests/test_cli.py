@@ -4,6 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 from clitools import invoke
 
 from koi_sb3.algorithm import KOIDDPG
@@ -98,6 +99,12 @@ def test_protocol_presets_and_explicit_options():
     for pixels in (["--obs", "pixels"], ["--set", "obs=pixels"]):  # auto is off for pixels, however obs is given
         config = json.loads(invoke("train", *pixels, "--dry-run").output)
         assert (config["resolved_critic_layer_norm"], config["resolved_demo_batch_fraction"]) == (False, 0.0)
+    assert paper["torch_threads"] == 0 and paper["resolved_torch_threads"] == 1  # auto: one thread for state runs
+    assert config["resolved_torch_threads"] == torch.get_num_threads()  # pixels keep torch's default
+    three = json.loads(invoke("train", "--obs", "pixels", "--set", "torch_threads=3", "--dry-run").output)
+    assert three["resolved_torch_threads"] == 3
+    negative = invoke("train", "--set", "torch_threads=-1", "--dry-run")
+    assert negative.exit_code != 0 and "torch_threads" in negative.output and ">= 0" in negative.output
     off = json.loads(invoke("train", "--set", "demo_batch_fraction=0", "--dry-run").output)
     assert (off["resolved_critic_layer_norm"], off["resolved_demo_batch_fraction"]) == (True, 0.0)
     fixed = json.loads(invoke("train", "--protocol", "fixed-variation", "--bc-steps", "300", "--dry-run").output)
