@@ -274,8 +274,9 @@ class TrainConfig:
     """Torch device of the networks: auto (CUDA when there is one) | cpu | cuda | cuda:N."""
     torch_threads: int = 0
     """Torch CPU threads; 0 (auto): one for state observations (their small networks lose more to a second
-    thread's waits than they gain; docs/benchmarks.md, "What the code costs"), torch's default (a thread per core)
-    for pixels; config.json's resolved_torch_threads says which ran. Use 1 per process for parallel runs."""
+    thread's waits than they gain; docs/benchmarks.md, "The quickstart's budget, and one thread for state runs"),
+    torch's default (a thread per core) for pixels; config.json's resolved_torch_threads says which ran. Use 1
+    per process for parallel runs."""
     eval_every: int = 5000
     """Env steps between evaluations (the public code: 10,000 frames)."""
     eval_episodes: int = 50
