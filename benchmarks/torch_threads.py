@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import json
 import os
 import shlex
@@ -40,6 +41,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from cost import machine  # benchmarks/ is the script's folder
@@ -99,6 +101,20 @@ def timed_parts(torch_threads: int, wait_policy: str | None, repeats: int) -> di
     return ast.literal_eval(done.stdout.strip().splitlines()[-1])
 
 
+@contextlib.contextmanager
+def busy_neighbour(busy: bool) -> Iterator[None]:
+    """With ``busy``, a one-thread matrix-product loop runs beside the block (killed after it)."""
+    if not busy:
+        yield
+        return
+    neighbour = subprocess.Popen([sys.executable, "-c", NEIGHBOUR], env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        yield
+    finally:
+        neighbour.kill()
+        neighbour.wait()
+
+
 def timed_run(command: list[str], torch_threads: int, wait_policy: str | None) -> float:
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
     env.setdefault("MUJOCO_GL", "egl")
@@ -135,18 +151,11 @@ def main() -> None:
     seconds: dict[str, dict[str, list[float]]] = {c: {s: [] for s in SETTINGS} for c in ("idle", "beside a busy core")}
     start = time.perf_counter()
     for condition, times in seconds.items():
-        neighbour = None
-        if condition != "idle":
-            neighbour = subprocess.Popen([sys.executable, "-c", NEIGHBOUR], env={**os.environ, "OMP_NUM_THREADS": "1"})
-        try:
+        with busy_neighbour(condition != "idle"):
             for _ in range(args.repeats):
                 for label, (threads, policy) in SETTINGS.items():
                     times[label].append(round(timed_run(command, threads, policy), 1))
                     print(f"{condition:20s} {label:38s} {times[label][-1]:7.1f} s", flush=True)
-        finally:
-            if neighbour is not None:
-                neighbour.kill()
-                neighbour.wait()
     medians = {c: {s: statistics.median(v) for s, v in times.items()} for c, times in seconds.items()}
     out = REPO / "docs" / "results" / f"{args.name or 'torch_threads'}.json"
     record = {"command": "python benchmarks/torch_threads.py " + shlex.join(sys.argv[1:]), "machine": machine(),
@@ -166,17 +175,10 @@ def run_parts(args: argparse.Namespace) -> None:
     parts: dict[str, dict[str, dict[str, float]]] = {c: {} for c in ("idle", "beside a busy core")}
     start = time.perf_counter()
     for condition, rows in parts.items():
-        neighbour = None
-        if condition != "idle":
-            neighbour = subprocess.Popen([sys.executable, "-c", NEIGHBOUR], env={**os.environ, "OMP_NUM_THREADS": "1"})
-        try:
+        with busy_neighbour(condition != "idle"):
             for label, (threads, policy) in SETTINGS.items():
                 rows[label] = timed_parts(threads, policy, args.repeats)
                 print(f"{condition:20s} {label:38s} {rows[label]}", flush=True)
-        finally:
-            if neighbour is not None:
-                neighbour.kill()
-                neighbour.wait()
     out = REPO / "docs" / "results" / f"{args.name or 'torch_threads_parts'}.json"
     record = {"command": "python benchmarks/torch_threads.py " + shlex.join(sys.argv[1:]), "machine": machine(),
               "cpu_flags": cpu_flags(), "date": time.strftime("%Y-%m-%d"),
