@@ -63,6 +63,20 @@ def cpu_flags() -> str:
     return " ".join(chosen) or "none of avx512, amx, avx_vnni"
 
 
+def thread_count(torch_threads: int) -> int:
+    """A setting's torch threads: 0 is a thread per core (passed explicitly: the CLI's auto gives state runs one)."""
+    return torch_threads or (os.cpu_count() or 1)
+
+
+def child_environment(wait_policy: str | None) -> dict[str, str]:
+    """This process's environment without the thread settings, with ``wait_policy`` as OMP_WAIT_POLICY if given."""
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
+    env.setdefault("MUJOCO_GL", "egl")
+    if wait_policy is not None:
+        env["OMP_WAIT_POLICY"] = wait_policy
+    return env
+
+
 PARTS_CHILD = """
 import sys, time
 import torch as th
@@ -91,13 +105,9 @@ print(repr(best))
 
 def timed_parts(torch_threads: int, wait_policy: str | None, repeats: int) -> dict[str, float]:
     """One fresh process's fastest BC step, update and action (ms) with these threads and wait policy."""
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
-    env.setdefault("MUJOCO_GL", "egl")
-    if wait_policy:  # the library alone (no CLI) leaves an unset policy to OpenMP
-        env["OMP_WAIT_POLICY"] = wait_policy
-    threads = torch_threads or (os.cpu_count() or 1)
-    done = subprocess.run([sys.executable, "-c", PARTS_CHILD, str(threads), str(repeats)], env=env, check=True,
-                          cwd=Path(__file__).parent, capture_output=True, text=True)
+    env = child_environment(wait_policy or None)  # no CLI here to read an empty value as unset
+    command = [sys.executable, "-c", PARTS_CHILD, str(thread_count(torch_threads)), str(repeats)]
+    done = subprocess.run(command, env=env, check=True, cwd=Path(__file__).parent, capture_output=True, text=True)
     return ast.literal_eval(done.stdout.strip().splitlines()[-1])
 
 
@@ -116,17 +126,14 @@ def busy_neighbour(busy: bool) -> Iterator[None]:
 
 
 def timed_run(command: list[str], torch_threads: int, wait_policy: str | None) -> float:
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
-    env.setdefault("MUJOCO_GL", "egl")
-    if wait_policy is not None:
-        env["OMP_WAIT_POLICY"] = wait_policy
+    env = child_environment(wait_policy)
     run_dir = Path(tempfile.mkdtemp(prefix="koi_threads_"))
     shutil.rmtree(run_dir)  # train wants a directory it creates itself
     try:
         start = time.perf_counter()
-        threads = torch_threads or (os.cpu_count() or 1)  # 0: a thread per core (the CLI's auto gives state runs one)
-        subprocess.run([*command, "--set", f"torch_threads={threads}", "--out", str(run_dir)], env=env,
-                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        threads = ["--set", f"torch_threads={thread_count(torch_threads)}"]
+        subprocess.run([*command, *threads, "--out", str(run_dir)], env=env, check=True, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.PIPE)
         return time.perf_counter() - start
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
