@@ -79,7 +79,7 @@ class KOIPolicy(TD3Policy):
 
     def set_training_mode(self, mode: bool) -> None:
         """SB3's, skipped when the actor and critic are already in ``mode``: SB3 calls it before every action,
-        and walking every submodule each time was about a tenth of an acting step's time."""
+        and each call would otherwise walk every submodule of the policy."""
         if self.training == mode and self.actor.training == mode and self.critic.training == mode:
             return
         super().set_training_mode(mode)
