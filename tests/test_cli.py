@@ -209,6 +209,7 @@ def test_train_evaluate_reward_plot(demo_file, tmp_path):
     assert result.exit_code == 2 and "is not a run directory" in result.output
 
 
+@pytest.mark.slow
 def test_relative_policy_inputs_train_on_full_observations_for_the_reward(demo_file, tmp_path):
     """The learner sees 11 relative values; the OT reward, the demos on disk and saved rollouts keep all 39."""
     run = tmp_path / "run"
@@ -285,6 +286,7 @@ def test_missing_gl_library_names_the_debian_packages(tmp_path):
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.slow
 def test_resume_with_steps_extends_a_finished_run(demo_file, tmp_path):
     run = tmp_path / "run"
     first = invoke("train", "--steps", "300", "--out", run, "--demos", demo_file, "--keep-buffer", *TINY)

@@ -35,13 +35,15 @@ def test_env_resets_from_an_init_state_and_steps(bowl_env):
     assert not np.allclose(observation[:39], first[:39])  # the arm moved
 
 
-def test_evaluation_env_cycles_through_all_init_states(bowl_env):
-    env = LiberoEnv("put_the_bowl_on_the_plate", cycle=True, seed=3)
+def test_evaluation_env_cycles_through_all_init_states():
+    env = LiberoEnv("put_the_bowl_on_the_plate", cycle=True, seed=3, hard_reset=False)  # the order is the same
     seen = [env.reset()[1]["init_state"] for _ in range(50)]
+    assert env.simulation_env.hard_reset is False
     env.close()
     assert sorted(seen) == list(range(50))
 
 
+@pytest.mark.slow
 def test_a_saved_state_renders_the_frame_it_had(bowl_env):
     env = LiberoEnv("put_the_bowl_on_the_plate", camera_size=32, seed=0)
     env.reset(options={"init_state": 3})
@@ -89,6 +91,7 @@ def test_cli_dry_run_shows_the_libero_preset():
     assert config["suite"] == "libero" and config["protocol"] == "libero" and config["max_episode_steps"] == 200
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", PAPER_TASKS)
 def test_scripted_expert_succeeds_on_each_paper_task_with_subgoal_flags(tmp_path, task):
     from koi_sb3.demos import load_demos
@@ -115,6 +118,7 @@ def test_cli_collects_libero_expert_demos_and_refuses_a_task_without_expert(tmp_
     assert result.exit_code == 2 and "no scripted expert" in result.output and not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_key_states_on_a_libero_demo_from_flags_indices_and_a_vlm(tmp_path):
     """The three semantic sources on a recorded wine-bottle demo: the BDDL subgoal flags, manual
     indices, and the VLM source on the demo's rendered frames (a real server on loopback)."""

@@ -20,7 +20,9 @@ def test_committed_without_outputs(path):
             assert cell.outputs == [] and cell.execution_count is None, f"{path.name} has outputs"
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+# The first notebook runs by default; the others (10 s to a minute each) with the slow tests.
+@pytest.mark.parametrize("path", [p if p.stem == "01_key_states" else pytest.param(p, marks=pytest.mark.slow)
+                                  for p in NOTEBOOKS], ids=lambda p: p.stem)
 def test_runs_top_to_bottom(path, tmp_path):
     from nbclient import NotebookClient
 

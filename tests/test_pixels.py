@@ -324,6 +324,7 @@ def test_pixel_demos_need_frames_of_the_env_size():
         pixel_demos([big], pixel_cartpole(size=16).observation_space)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obs", ["pixels", "pixels+state"])
 def test_cli_trains_on_pixels_for_500_steps(tmp_path, obs):
     """`koi-sb3 train --obs pixels`: a Meta-World run from its own scripted demo, every file written."""

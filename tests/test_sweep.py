@@ -113,6 +113,7 @@ def test_local_sweep_runs_each_setting_reruns_nothing_and_summarises(tmp_path, d
     assert [o.status for o in run_sweep(runs)] == ["skipped", "skipped"]
 
 
+@pytest.mark.slow
 def test_a_failing_run_is_recorded_and_does_not_stop_the_others(tmp_path, demo_file):
     spec_path = write_spec(tmp_path / "spec.toml", tmp_path / "out",
                            {"demos": [str(demo_file), str(tmp_path / "no_such_demos.npz")]},
@@ -128,6 +129,7 @@ def test_a_failing_run_is_recorded_and_does_not_stop_the_others(tmp_path, demo_f
     assert invoke("sweep", spec_path, "--summary").exit_code == 1  # still listed until it succeeds
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, demo_file):
     spec_path = write_spec(tmp_path / "spec.toml", tmp_path / "out", {"seed": [0]},
                            {**TINY, "steps": 1500, "checkpoint_every": 200, "method": "rot",
@@ -151,6 +153,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, demo_file):
     assert segments[0] == 0 and segments[-1] >= checkpoint > 0  # it continued, it did not start again
 
 
+@pytest.mark.slow
 def test_ray_backend_writes_the_same_layout(tmp_path, demo_file):
     ray = pytest.importorskip("ray")
     fixed = {**TINY, "demos": str(demo_file)}

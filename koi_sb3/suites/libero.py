@@ -121,12 +121,16 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
     ``info["is_success"]`` is ``check_success()``, and for the paper's tasks ``grasped`` and
     ``above_target`` mark the subgoals (:func:`koi_sb3.suites.libero_experts.subgoal_flags`);
     ``render()`` returns the ``agentview`` camera upright when ``camera_size`` is set.
+    ``hard_reset=False`` keeps robosuite's loaded model between resets (3 ms a reset instead of
+    1.5 s on an AMD EPYC Zen 5): the reset observation is the same, but the steps after it are not
+    bit-identical to a hard reset's (2.5e-3 apart after 10 steps), so demos, training and evaluation
+    keep LIBERO's hard reset.
     """
 
     metadata = {"render_modes": ["rgb_array"]}  # noqa: RUF012 (gymnasium's convention)
 
     def __init__(self, task: str, *, camera_size: int | None = None, cycle: bool = False, seed: int | None = None,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, hard_reset: bool = True) -> None:
         check_task(task)
         libero = import_libero()
         import torch
@@ -142,7 +146,8 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
         if camera_size is not None:
             cameras = {"has_offscreen_renderer": True, "use_camera_obs": True, "camera_names": ["agentview"],
                        "camera_heights": camera_size, "camera_widths": camera_size}
-        self.env = libero.envs.env_wrapper.ControlEnv(bddl_file_name=str(bddl), has_renderer=False, **cameras)
+        self.env = libero.envs.env_wrapper.ControlEnv(bddl_file_name=str(bddl), has_renderer=False,
+                                                    hard_reset=hard_reset, **cameras)
         self.task, self.camera_size, self.cycle, self.render_mode = task, camera_size, cycle, render_mode
         self._order: list[int] = []
         self._last: dict[str, np.ndarray] = {}
