@@ -193,7 +193,8 @@ def compare_on_shared_seeds(koi: Mapping[str, Any], rot: Mapping[str, Any]) -> t
     if koi["seeds"] != rot["seeds"]:
         return None, (f"not judged: KOI {koi_mean:.2f} over {koi['seeds']} seeds, ROT {rot_mean:.2f} over "
                       f"{rot['seeds']}, seed ids not all recorded")
-    return bool(koi_mean > rot_mean), f"{koi_mean:.2f} against {rot_mean:.2f} ({koi['seeds']} seeds each)"
+    seeds = f"{koi['seeds']} seed" + ("s" if koi["seeds"] != 1 else "")
+    return bool(koi_mean > rot_mean), f"{koi_mean:.2f} against {rot_mean:.2f} ({seeds} each)"
 
 
 def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_label: str,
