@@ -156,3 +156,33 @@ def test_key_states_on_a_libero_demo_from_flags_indices_and_a_vlm(tmp_path):
     images = [part for part in select["messages"][0]["content"] if part["type"] == "image_url"]
     assert len(images) >= 7 and chosen.semantic_source["source"] == "vlm"
     assert len(chosen.semantic) == 2 and 0 < chosen.semantic[0] < chosen.semantic[1] <= demo.num_steps
+
+
+def _write_config_after(barrier, folder):
+    import os
+
+    from koi_sb3.suites import libero
+
+    os.environ["LIBERO_CONFIG_PATH"] = str(folder)
+    barrier.wait()
+    libero._write_config()
+
+
+def test_processes_writing_the_config_at_once_all_succeed(tmp_path):
+    """pytest-xdist's workers (or two runs) may find the config missing together: each writes it whole."""
+    import multiprocessing
+
+    import yaml
+
+    context = multiprocessing.get_context("fork")
+    for attempt in range(10):
+        folder = tmp_path / str(attempt)
+        barrier = context.Barrier(4)
+        processes = [context.Process(target=_write_config_after, args=(barrier, folder)) for _ in range(4)]
+        for process in processes:
+            process.start()
+        for process in processes:
+            process.join(60)
+        assert [p.exitcode for p in processes] == [0, 0, 0, 0]
+        assert yaml.safe_load((folder / "config.yaml").read_text())["benchmark_root"].endswith("libero/libero")
+        assert sorted(p.name for p in folder.iterdir()) == ["config.yaml"]  # no temporary file left behind

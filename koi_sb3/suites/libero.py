@@ -77,7 +77,7 @@ def _write_config() -> None:
     if path.is_file() and (yaml.safe_load(path.read_text()) or {}) == wanted:
         return
     folder.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_suffix(".tmp")
+    temporary = path.with_name(f"config.{os.getpid()}.tmp")  # test processes may write it at once
     temporary.write_text(yaml.safe_dump(wanted))
     temporary.replace(path)
 
@@ -121,10 +121,10 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
     ``info["is_success"]`` is ``check_success()``, and for the paper's tasks ``grasped`` and
     ``above_target`` mark the subgoals (:func:`koi_sb3.suites.libero_experts.subgoal_flags`);
     ``render()`` returns the ``agentview`` camera upright when ``camera_size`` is set.
-    ``hard_reset=False`` keeps robosuite's loaded model between resets (3 ms a reset instead of
-    1.5 s on an AMD EPYC Zen 5): the reset observation is the same, but the steps after it are not
-    bit-identical to a hard reset's (2.5e-3 apart after 10 steps), so demos, training and evaluation
-    keep LIBERO's hard reset.
+    ``hard_reset=False`` keeps robosuite's loaded model between resets (milliseconds instead of over
+    a second: the 50-reset test of tests/test_libero.py, 65 s with hard resets, takes about one): the
+    reset observation is the same, but the steps after it are not bit-identical to a hard reset's, so
+    demos, training and evaluation keep LIBERO's hard reset.
     """
 
     metadata = {"render_modes": ["rgb_array"]}  # noqa: RUF012 (gymnasium's convention)
