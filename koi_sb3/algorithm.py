@@ -497,6 +497,7 @@ class KOIDDPG(DDPG):
         if isinstance(self.policy, DrQPolicy):
             self.policy.encoder_trained_by_actor(True)  # the public code's BC trains the encoder too
         losses: list[float] = []
+        augmented = self.pixels and self.augmentation_pad > 0
         iterator: Any = range(steps)
         if progress_bar:
             from rich.progress import track
@@ -504,9 +505,17 @@ class KOIDDPG(DDPG):
             iterator = track(iterator, description="BC pretraining")
         for step in iterator:
             index = th.randint(len(self.demo_observations), (batch_size,), device=self.device)
+            if augmented:  # each draw gets its own random shift
+                rows, counts = index, None
+            else:  # a row drawn k times goes through the actor once and counts k times
+                rows, counts = th.unique(index, return_counts=True)
             with self._autocast():
-                predictions = self.actor(self._augment(self._structured(self.demo_observations[index])))
-            loss = F.mse_loss(predictions.float(), self.demo_actions[index])
+                predictions = self.actor(self._augment(self._structured(self.demo_observations[rows])))
+            squared_errors = (predictions.float() - self.demo_actions[rows]).pow(2)
+            if counts is None:
+                loss = squared_errors.mean()
+            else:
+                loss = squared_errors.mean(dim=1) @ counts.float() / batch_size
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -553,6 +562,25 @@ class KOIDDPG(DDPG):
     def _q(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """``min`` over the Q heads (the public code's actor and Q-filter use the min), ``(B, 1)``."""
         return th.cat(self.critic(observations, actions), dim=1).min(dim=1, keepdim=True).values.float()
+
+    def _q_of_both(self, observations: Any, first: th.Tensor, second: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """:meth:`_q` at two actions for each state, ``((B, 1), (B, 1))``, in one critic pass.
+
+        The two batches go through the critic stacked, ``(2B, ...)``: when acting (B = 1) the per-layer
+        overhead is most of a pass (docs/benchmarks.md, "A cheaper BC step and action"). Pixels keep
+        two passes (the encoder's memo is per batch).
+
+        Example:
+            >>> q_bc, q_pi = model._q_of_both(obs, bc_actions, pi_actions)  # doctest: +SKIP
+        """
+        if self.pixels:
+            return self._q(observations, first), self._q(observations, second)
+        if isinstance(observations, dict):
+            both_observations: Any = {key: th.cat([value, value]) for key, value in observations.items()}
+        else:
+            both_observations = th.cat([observations, observations])
+        values = self._q(both_observations, th.cat([first, second]))
+        return values[:len(first)], values[len(first):]
 
     def bc_weight(self, observations: th.Tensor, q_policy: th.Tensor,
                   bc_actions: th.Tensor | None = None) -> th.Tensor:
@@ -692,15 +720,21 @@ class KOIDDPG(DDPG):
         if not self.bc_proposals:
             return actions
         bc_actions = self.bc_actor(observations)
+        # Until the actor's first update it is BC's copy: its proposal is BC's, so no choice was made and
+        # the step says nothing about the critic's error on either (the calibration leaves it out).
+        same = (actions == bc_actions).all(dim=1)
+        calibrating = self._acting and self.proposal_margin == "calibrated"
+        if bool(same.all()):  # one action whichever is chosen (the seed steps): the critic is not asked
+            if calibrating:
+                self._last_choice = np.full(len(actions), -1, dtype=np.int8)
+            return actions
         if self.return_gate and not (self._probing or self.actor_gate_open):
             use_bc = th.ones((len(actions), 1), dtype=th.bool, device=actions.device)
         else:
             margin = 0.0 if self._acting and self._margin_probe_episode() else self.margin
-            use_bc = self._q(observations, bc_actions) + margin > self._q(observations, actions)
-        if self._acting and self.proposal_margin == "calibrated":
-            # Until the actor's first update it is BC's copy: its proposal is BC's, so no choice was made and
-            # the step says nothing about the critic's error on either (the calibration leaves it out).
-            same = (actions == bc_actions).all(dim=1)
+            q_bc, q_policy = self._q_of_both(observations, bc_actions, actions)
+            use_bc = q_bc + margin > q_policy
+        if calibrating:
             self._last_choice = th.where(same, -1, use_bc[:, 0].to(th.int8)).cpu().numpy()
         return th.where(use_bc, bc_actions, actions)
 

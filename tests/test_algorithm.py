@@ -1,3 +1,4 @@
+import copy
 from collections import deque
 
 import gymnasium as gym
@@ -28,6 +29,26 @@ def test_bc_pretraining_fits_the_demo(cartpole_demo):
         assert th.equal(target, actor)
     for frozen, actor in zip(model.bc_actor.parameters(), model.actor.parameters(), strict=True):
         assert th.equal(frozen, actor) and not frozen.requires_grad
+
+
+def test_bc_pretraining_loss_is_the_mean_over_every_draw(cartpole_demo):
+    # Rows drawn twice go through the actor once with weight 2: the loss is F.mse_loss over the 256 draws.
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
+    reference = copy.deepcopy(model.actor)
+    optimizer = th.optim.Adam(reference.parameters(), lr=1e-3, fused=True)
+    th.manual_seed(3)
+    losses = model.pretrain_bc(steps=3, batch_size=256, learning_rate=1e-3)
+    th.manual_seed(3)
+    for loss in losses:
+        index = th.randint(len(model.demo_observations), (256,))
+        assert len(th.unique(index)) < 256  # the demo (60 steps) is shorter than the batch: rows repeat
+        expected = th.nn.functional.mse_loss(reference(model.demo_observations[index]), model.demo_actions[index])
+        assert loss == pytest.approx(expected.item(), rel=1e-5)
+        optimizer.zero_grad()
+        expected.backward()
+        optimizer.step()
+    for trained, expected_parameter in zip(model.actor.parameters(), reference.parameters(), strict=True):
+        assert th.allclose(trained, expected_parameter, atol=1e-6)
 
 
 def test_pretrain_without_demos_is_an_error(cartpole_demo):
@@ -517,6 +538,38 @@ def test_bc_proposals_act_and_bootstrap_with_the_action_the_critic_prefers(cartp
     single, _ = ibrl.predict(observations[1].numpy(), deterministic=True)  # one unbatched observation
     assert single.shape == ibrl.action_space.shape
     assert "_predict" not in vars(ibrl.policy)  # the override lasts one call
+
+
+def test_one_critic_pass_scores_both_proposals_as_two_passes_would(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True, **SMALL)
+    th.manual_seed(0)
+    observations, first, second = th.randn((7, 4)), th.rand((7, 1)) * 2 - 1, th.rand((7, 1)) * 2 - 1
+    with th.no_grad():
+        q_first, q_second = model._q_of_both(observations, first, second)
+        for q, actions in ((q_first, first), (q_second, second)):
+            assert q.shape == (7, 1) and th.allclose(q, model._q(observations, actions), atol=1e-6)
+
+
+def test_bc_proposals_do_not_ask_the_critic_while_the_actor_is_bc(cartpole_demo):
+    # Before the actor's first update both proposals are one action: the critic is not run, the choice
+    # is "none" (-1) for the margin's calibration, and the action is that action.
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True,
+                    proposal_margin="calibrated", **SMALL)
+    model.pretrain_bc(steps=5)
+    calls = []
+    hook = model.critic.register_forward_hook(lambda *_: calls.append(1))
+    observations = th.randn((6, 4))
+    model._acting = True
+    with th.no_grad():
+        assert th.equal(model.select_actions(observations), model.actor(observations))
+    assert calls == [] and model._last_choice.tolist() == [-1] * 6
+    with th.no_grad():
+        model.actor.mu[0].bias.add_(0.5)  # the actor moves: now the critic chooses
+        model.select_actions(observations)
+    hook.remove()
+    model._acting = False
+    assert calls == [1]  # one pass for both proposals
+    assert set(model._last_choice.tolist()) <= {0, 1}
 
 
 def test_bc_proposals_learn_save_and_load(cartpole_demo, tmp_path):

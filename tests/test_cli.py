@@ -370,6 +370,19 @@ def test_an_unknown_bc_weight_mode_is_refused_before_anything_is_written(tmp_pat
     assert not (tmp_path / "run").exists()
 
 
+def test_the_cli_keeps_pot_from_loading_jax():
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("POT_BACKEND_DISABLE_")}
+    code = ("import sys, koi_sb3_cli, ot; "
+            "print('jax' in sys.modules, [type(b).__name__ for b in ot.backend.get_backend_list()])")
+    result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False ['NumpyBackend', 'TorchBackend']"
+
+
 @pytest.mark.parametrize("given, seen", [(None, "PASSIVE"), ("ACTIVE", "ACTIVE"), ("", None)])
 def test_the_cli_sets_a_passive_openmp_wait_policy_before_torch_loads(given, seen):
     # OpenMP reads OMP_WAIT_POLICY once, when torch loads it: the CLI must set it before anything imports torch.
