@@ -190,11 +190,13 @@ def compare_on_shared_seeds(koi: Mapping[str, Any], rot: Mapping[str, Any]) -> t
         seeds = ", ".join(str(i) for i in shared)
         return koi_mean > rot_mean, f"{koi_mean:.2f} against {rot_mean:.2f} (seeds {seeds})"
     koi_mean, rot_mean = koi["mean_success"]["mean"], rot["mean_success"]["mean"]
+    def count(seeds: int) -> str:
+        return f"{seeds} seed" + ("s" if seeds != 1 else "")
+
     if koi["seeds"] != rot["seeds"]:
-        return None, (f"not judged: KOI {koi_mean:.2f} over {koi['seeds']} seeds, ROT {rot_mean:.2f} over "
-                      f"{rot['seeds']}, seed ids not all recorded")
-    seeds = f"{koi['seeds']} seed" + ("s" if koi["seeds"] != 1 else "")
-    return bool(koi_mean > rot_mean), f"{koi_mean:.2f} against {rot_mean:.2f} ({seeds} each)"
+        return None, (f"not judged: KOI {koi_mean:.2f} over {count(koi['seeds'])}, ROT {rot_mean:.2f} over "
+                      f"{count(rot['seeds'])}, seed ids not all recorded")
+    return bool(koi_mean > rot_mean), f"{koi_mean:.2f} against {rot_mean:.2f} ({count(koi['seeds'])} each)"
 
 
 def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_label: str,

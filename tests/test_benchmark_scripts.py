@@ -88,3 +88,28 @@ def test_torch_threads_parts_child_gets_its_threads_and_wait_policy(monkeypatch)
     assert script.timed_parts(1, None, 2) == {"threads": 1.0, "repeats": 2.0, "passive": 0.0}
     assert script.timed_parts(0, "PASSIVE", 1)["threads"] == float(os.cpu_count() or 1)
     assert script.timed_parts(0, "PASSIVE", 1)["passive"] == 1.0
+
+
+def test_quickstart_time_runs_each_revision_from_its_own_checkout(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(SCRIPTS))  # it imports benchmarks/cost.py, as when run as a script
+    script = load_script("quickstart_time")
+    code = "import koi_sb3, koi_sb3_cli; print(koi_sb3.__file__); print(koi_sb3_cli.__file__)"
+    with script.checkouts(["HEAD"]) as folders:
+        tree = folders["HEAD"] / "tree"
+        assert (tree / "setup.cfg").is_file()
+        done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=script.launch_env(folders["HEAD"]),
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        files = [Path(line).resolve() for line in done.stdout.split()]
+        assert files == [tree.resolve() / "koi_sb3" / "__init__.py", tree.resolve() / "cli" / "__init__.py"]
+    assert not tree.exists()  # the worktree is removed
+    listed = subprocess.run(["git", "-C", str(SCRIPTS.parent), "worktree", "list"], capture_output=True, text=True)
+    assert str(tree) not in listed.stdout
+    run = tmp_path / "run"
+    (run / "logs" / "from_step_0").mkdir(parents=True)
+    (run / "logs" / "from_step_0" / "progress.csv").write_text(
+        "bc/loss,bc/step,time/time_elapsed,time/total_timesteps\n0.5,100,,\n,,3,600\n,,61,10000\n")
+    assert script.fine_tuning_seconds(run) == 61.0
+    bad = subprocess.run([sys.executable, str(SCRIPTS / "quickstart_time.py"), "--revisions", "no-such-revision"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--revisions: 'no-such-revision' is not a commit" in bad.stderr

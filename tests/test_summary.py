@@ -55,6 +55,8 @@ def test_ahead_of_rot_is_judged_on_the_seeds_both_have(tmp_path: Path) -> None:
     verdict, = judge_criteria(old, "koi", "rot", tasks=["bin-picking-v3"])
     assert verdict.ahead_of_rot is None and verdict.rot_comparison.startswith("not judged: KOI 0.27 over 3 seeds")
     assert "| 0 of 0 |" in criteria_table([verdict]).splitlines()[-1]
+    verdict, = judge_criteria([{**old[0], "seeds": 1}, old[1]], "koi", "rot", tasks=["bin-picking-v3"])
+    assert verdict.rot_comparison.endswith("over 1 seed, ROT 0.20 over 2 seeds, seed ids not all recorded")
     verdict, = judge_criteria([{**old[0], "method": "rot"}, old[0]], "koi", "rot", tasks=["bin-picking-v3"])
     assert verdict.ahead_of_rot is False and verdict.rot_comparison == "0.27 against 0.27 (3 seeds each)"
 
