@@ -190,6 +190,7 @@ def compare_on_shared_seeds(koi: Mapping[str, Any], rot: Mapping[str, Any]) -> t
         seeds = ", ".join(str(i) for i in shared)
         return koi_mean > rot_mean, f"{koi_mean:.2f} against {rot_mean:.2f} (seeds {seeds})"
     koi_mean, rot_mean = koi["mean_success"]["mean"], rot["mean_success"]["mean"]
+
     def count(seeds: int) -> str:
         return f"{seeds} seed" + ("s" if seeds != 1 else "")
 
