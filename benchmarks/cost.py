@@ -47,6 +47,11 @@ def machine() -> str:
     return f"{platform.machine()}, {os.cpu_count()} cores ({model}), Python {platform.python_version()}"
 
 
+def speed_flags() -> list[str]:
+    """The CPU flags that decide torch's fast paths here (AVX2/AVX-512, BF16, AMX, VNNI) this machine has."""
+    return sorted(read_cpu_flags() & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx_vnni"})
+
+
 def time_call(function: Any, repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -221,7 +226,7 @@ def main() -> None:
     start = time.time()
     if args.training_only:
         runs = [bench_training(steps=2000, repeats=2), bench_training(steps=600, repeats=2, width=1024)]
-        flags = sorted(read_cpu_flags() & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"})
+        flags = speed_flags()
         out = REPO / "docs" / "results" / "cost_training.json"
         out.write_text(json.dumps({"command": "python benchmarks/cost.py --training-only", "machine": machine(),
                                    "cpu_flags": flags, "date": time.strftime("%Y-%m-%d"),

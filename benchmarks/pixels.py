@@ -33,11 +33,10 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
-from cost import machine  # noqa: E402
+from cost import machine, speed_flags  # noqa: E402
 
 from koi_sb3.choices import ObservationMode  # noqa: E402
 from koi_sb3.config import TrainConfig  # noqa: E402
-from koi_sb3.precision import read_cpu_flags  # noqa: E402
 from koi_sb3.suites import get_suite  # noqa: E402
 
 
@@ -138,7 +137,7 @@ def main() -> None:
     trained = in_subprocess("training", args.train_steps, args.learning_starts, args.device)
     filled = in_subprocess("fill_buffer", args.buffer_steps)
     sb3_layout = args.buffer_steps * 2 * 9 * 84 * 84  # obs and next_obs, whole stacks, uint8
-    flags = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in read_cpu_flags()]
+    flags = speed_flags()
     result: dict[str, Any] = {
         "machine": machine(), "cpu_flags": flags, "command": "python benchmarks/pixels.py " + shlex.join(sys.argv[1:]),
         "date": time.strftime("%Y-%m-%d"), "seconds": round(time.perf_counter() - started),

@@ -33,10 +33,10 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
-from cost import machine, time_call  # noqa: E402 (benchmarks/ is the script's folder)
+from cost import machine, speed_flags, time_call  # noqa: E402 (benchmarks/ is the script's folder)
 from torch import nn  # noqa: E402
 
-from koi_sb3.precision import autocast, read_cpu_flags  # noqa: E402
+from koi_sb3.precision import autocast  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -190,7 +190,7 @@ def main() -> None:
     inference = median_ms(lambda: model.predict(observation, deterministic=False), 300)
     episode = [reward_env.reset()[0]] + [reward_env.step(reward_env.action_space.sample())[0] for _ in range(140)]
     ot_episode = median_ms(lambda: reward_env.episode_rewards(np.asarray(episode)), 20)
-    flags = sorted(read_cpu_flags() & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx_vnni"})
+    flags = speed_flags()
     payload = {
         "command": f"python benchmarks/profile_update.py --width {args.width} --learner {args.learner}"
                    + (f" --name {args.name}" if args.name else ""),

@@ -30,9 +30,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from cost import machine  # benchmarks/ is the script's folder
-
-from koi_sb3.precision import read_cpu_flags
+from cost import machine, speed_flags  # benchmarks/ is the script's folder
 
 REPO = Path(__file__).resolve().parents[1]
 README_ARGS = "--task door-unlock-v3 --steps 10000 --bc-steps 20000 --eval-episodes 10"
@@ -119,7 +117,7 @@ def main() -> None:
                 runs[revision].append(result)
                 print(f"{revision} run {repeat}: {result['seconds']:.1f} s, CPU {result['cpu_seconds']:.1f} s "
                       f"(fine-tuning {result['fine_tuning_seconds']:.0f} s), success {result['success']}")
-    flags = sorted(read_cpu_flags() & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx_vnni"})
+    flags = speed_flags()
     first = args.revisions[0]
 
     def fastest(rows: list[dict[str, Any]], key: str) -> float:
