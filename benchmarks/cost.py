@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from koi_sb3.episode_rewards import EpisodeRewards
-from koi_sb3.precision import native_bf16, read_cpu_flags
+from koi_sb3.precision import native_bf16
+from koi_sb3.run_dir import cpu_record
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
@@ -49,7 +50,7 @@ def machine() -> str:
 
 def speed_flags() -> list[str]:
     """The CPU flags that decide torch's fast paths here (AVX2/AVX-512, BF16, AMX, VNNI) this machine has."""
-    return sorted(read_cpu_flags() & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx_vnni"})
+    return cpu_record()["speed_flags"]
 
 
 def time_call(function: Any, repeats: int) -> float:

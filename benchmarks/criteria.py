@@ -7,7 +7,9 @@
 Each NAME is docs/results/NAME.json (or a path to a .json file). KOI's runs are the records labelled
 --koi, ROT's those labelled --rot; BC is each KOI run's step-0 evaluation. With --pool, records of
 one task and label from several files are pooled as disjoint seeds (give each seed in one file only).
-Prints a markdown table (koi_sb3.summary.criteria_table) and a one-line count.
+Prints a markdown table (koi_sb3.summary.criteria_table) and a one-line count. Where both runs of a
+seed recorded their CPU (config.json's ``cpu``), the ahead-of-ROT cell says whether each pair ran on one
+CPU: on another instruction set the same seed starts from a different BC policy.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Every file is written through an atomic rename, so an interrupted command never leaves a
 half-written one. Layout::
 
-    config.json            resolved TrainConfig + package versions + git revision
+    config.json            resolved TrainConfig + package versions + git revision + CPU
     demos.npz              the demos (when collected by the run)
     keystates.json         key states and marginals used
     evaluations.csv        step, success_rate, mean_return, episodes
@@ -38,8 +38,9 @@ from typing import Any
 from koi_sb3._files import atomic_path, atomic_write_text
 from koi_sb3.config import TrainConfig, config_from_json, dumps
 
-__all__ = ["CHECKPOINT", "REPLAY_BUFFER", "clear_unstarted_run", "kept_checkpoint_path", "load_run_config",
-           "make_logger", "resolved_config_json", "run_metadata", "save_checkpoint", "write_config",
+__all__ = ["CHECKPOINT", "REPLAY_BUFFER", "SPEED_FLAGS", "clear_unstarted_run", "cpu_record", "describe_cpu",
+           "kept_checkpoint_path", "load_run_config", "make_logger", "resolved_config_json", "run_metadata",
+           "save_checkpoint", "write_config",
            "write_final_model"]
 
 CHECKPOINT = Path("checkpoints") / "latest.zip"
@@ -47,8 +48,60 @@ REPLAY_BUFFER = Path("checkpoints") / "latest_replay_buffer.pkl"
 STATE = Path("checkpoints") / "state.json"
 
 
+# CPU flags that decide torch's fast paths (AVX2/AVX-512, BF16, AMX, VNNI): CPUs that differ in them
+# round differently, so two runs of one config part there.
+SPEED_FLAGS = frozenset({"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx_vnni"})
+
+
+def cpu_record(cpuinfo: str | Path = "/proc/cpuinfo") -> dict[str, Any]:
+    """The CPU a run ran on: model name, family and model numbers, and the :data:`SPEED_FLAGS` it has.
+
+    torch's CPU kernels take other code paths on another instruction set, so the same config and seed
+    give different runs on different CPUs; config.json keeps this record to tell such runs apart.
+    Fields are None (flags empty) where ``cpuinfo`` is missing (macOS, Windows).
+
+    Example:
+        >>> sorted(cpu_record())
+        ['family', 'model', 'model_name', 'speed_flags']
+    """
+    from koi_sb3.precision import read_cpu_flags  # torch loads with it; a run has it loaded already
+
+    try:
+        lines = Path(cpuinfo).read_text().splitlines()
+    except OSError:
+        lines = []
+    fields: dict[str, str] = {}
+    for line in lines:
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+        if not line.strip():
+            break  # the first processor's block is enough
+    family, model = fields.get("cpu family"), fields.get("model")
+    return {"model_name": fields.get("model name"),
+            "family": int(family) if family and family.isdigit() else None,
+            "model": int(model) if model and model.isdigit() else None,
+            "speed_flags": sorted(read_cpu_flags(cpuinfo) & SPEED_FLAGS)}
+
+
+def describe_cpu(record: dict[str, Any] | None) -> str | None:
+    """A short name of a :func:`cpu_record` for tables, None for runs that did not record one.
+
+    Example:
+        >>> describe_cpu({"model_name": "AMD EPYC", "family": 26, "model": 2, "speed_flags": ["avx2"]})
+        'AMD EPYC (family 26 model 2; avx2)'
+    """
+    if not record:
+        return None
+    name, family, model = record.get("model_name"), record.get("family"), record.get("model")
+    flags = ", ".join(record.get("speed_flags") or []) or "no AVX2"
+    if name is None and family is None:
+        return "unknown CPU"  # no /proc/cpuinfo where it ran
+    numbers = "" if family is None or model is None else f"family {family} model {model}; "
+    return f"{name or 'unknown CPU'} ({numbers}{flags})"
+
+
 def run_metadata() -> dict[str, Any]:
-    """Package versions and git revision, saved with every run's config."""
+    """Package versions, git revision and the CPU (:func:`cpu_record`), saved with every run's config."""
     versions: dict[str, str | None] = {}
     for package in ("koi-sb3", "stable-baselines3", "gymnasium", "metaworld", "mujoco", "torch", "pot",
                     "opencv-python-headless", "numpy"):
@@ -61,7 +114,8 @@ def run_metadata() -> dict[str, Any]:
                                   cwd=Path(__file__).parent, check=False).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         revision = None
-    return {"versions": versions, "git_revision": revision, "python": platform.python_version()}
+    return {"versions": versions, "git_revision": revision, "python": platform.python_version(),
+            "cpu": cpu_record()}
 
 
 def resolved_config_json(config: TrainConfig, **extra: Any) -> str:

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from koi_sb3.run_dir import describe_cpu
+
 __all__ = ["PAPER_TASKS", "TaskVerdict", "compare_on_shared_seeds", "criteria_table", "format_steps",
            "judge_criteria", "pool_records", "report_steps_for", "steps_to", "summarise_runs"]
 
@@ -46,7 +48,8 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
     """One record per ``(task, label)``: success at ``report_steps`` and over all evaluations (mean, std over
     seeds), steps to 50% and 80% per seed, and the BC level, largest fall below it and final minus it per seed.
     ``seed_ids`` (each run's config.json ``seed``, None where it has none) and ``mean_success_per_seed`` let
-    two records be compared on the seeds both have (:func:`judge_criteria`).
+    two records be compared on the seeds both have (:func:`judge_criteria`); ``cpu_per_seed`` names the CPU
+    each ran on (:func:`koi_sb3.run_dir.describe_cpu`; None for runs that did not record it).
 
     Runs with no evaluation yet are left out. A run shorter than a report step repeats its last evaluation there
     (``last_step`` says how far each got).
@@ -55,7 +58,7 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
 
     results = []
     for (task, label), run_dirs in sorted(groups.items()):
-        runs, seed_ids = [], []
+        runs, seed_ids, cpus = [], [], []
         for run_dir in run_dirs:
             if not (Path(run_dir) / "evaluations.csv").is_file():
                 continue
@@ -63,6 +66,7 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
             if len(steps):
                 runs.append((steps, success))
                 seed_ids.append(config.get("seed"))
+                cpus.append(describe_cpu(config.get("cpu")))
         if not runs:
             continue
         at = {}
@@ -78,7 +82,7 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
         results.append({
             "task": task, "method": label, "seeds": len(runs), "success_at": at,
             "mean_success": {"mean": float(np.mean(per_seed_mean)), "std": float(np.std(per_seed_mean))},
-            "seed_ids": seed_ids, "mean_success_per_seed": per_seed_mean,
+            "seed_ids": seed_ids, "mean_success_per_seed": per_seed_mean, "cpu_per_seed": cpus,
             "steps_to_50": [steps_to(s, v, 0.5) for s, v in runs],
             "steps_to_80": [steps_to(s, v, 0.8) for s, v in runs],
             "last_step": [int(s[-1]) for s, _ in runs], "bc_success": bc_level,
@@ -128,9 +132,8 @@ def pool_records(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     pooled["success_at"] = {step: _pooled_stat([(r["seeds"], r["success_at"][step]) for r in records])
                             for step in steps}
     pooled["mean_success"] = _pooled_stat([(r["seeds"], r["mean_success"]) for r in records])
-    for key, value in first.items():
-        if isinstance(value, list):
-            pooled[key] = [v for r in records for v in r.get(key, [None] * r["seeds"])]
+    for key in dict.fromkeys(key for r in records for key, value in r.items() if isinstance(value, list)):
+        pooled[key] = [v for r in records for v in r.get(key, [None] * r["seeds"])]
     return pooled
 
 
@@ -187,7 +190,7 @@ def compare_on_shared_seeds(koi: Mapping[str, Any], rot: Mapping[str, Any]) -> t
             return None, f"not judged: no seed in common (KOI {sorted(koi_ids)}, ROT {sorted(rot_ids)})"
         koi_mean = float(np.mean([m for i, m in zip(koi_ids, koi_means, strict=True) if i in shared]))
         rot_mean = float(np.mean([m for i, m in zip(rot_ids, rot_means, strict=True) if i in shared]))
-        seeds = ", ".join(str(i) for i in shared)
+        seeds = ", ".join(str(i) for i in shared) + _cpu_note(koi, rot, shared)
         return koi_mean > rot_mean, f"{koi_mean:.2f} against {rot_mean:.2f} (seeds {seeds})"
     koi_mean, rot_mean = koi["mean_success"]["mean"], rot["mean_success"]["mean"]
 
@@ -198,6 +201,25 @@ def compare_on_shared_seeds(koi: Mapping[str, Any], rot: Mapping[str, Any]) -> t
         return None, (f"not judged: KOI {koi_mean:.2f} over {count(koi['seeds'])}, ROT {rot_mean:.2f} over "
                       f"{count(rot['seeds'])}, seed ids not all recorded")
     return bool(koi_mean > rot_mean), f"{koi_mean:.2f} against {rot_mean:.2f} ({count(koi['seeds'])} each)"
+
+
+def _cpu_note(koi: Mapping[str, Any], rot: Mapping[str, Any], shared: Sequence[Any]) -> str:
+    """"; on one CPU" or "; seeds 1, 2 on different CPUs" where both records name each shared seed's CPU.
+
+    Runs of one seed on CPUs with other instruction sets start from different BC policies (the kernels
+    round differently), so only same-CPU pairs compare like for like.
+    """
+    def cpu_of(record: Mapping[str, Any]) -> dict[Any, str | None]:
+        cpus = record.get("cpu_per_seed") or [None] * record["seeds"]
+        return dict(zip(record["seed_ids"], cpus, strict=True))
+
+    koi_cpu, rot_cpu = cpu_of(koi), cpu_of(rot)
+    if any(koi_cpu[i] is None or rot_cpu[i] is None for i in shared):
+        return ""
+    different = [str(i) for i in shared if koi_cpu[i] != rot_cpu[i]]
+    if not different:
+        return "; on one CPU"
+    return f"; seed{'s' if len(different) > 1 else ''} {', '.join(different)} on different CPUs"
 
 
 def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_label: str,

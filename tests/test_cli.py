@@ -12,6 +12,7 @@ from koi_sb3.config import TrainConfig
 from koi_sb3.demos import load_demos
 from koi_sb3.features import relative_state
 from koi_sb3.pipeline import train
+from koi_sb3.run_dir import cpu_record, describe_cpu
 from koi_sb3.suites import get_suite
 
 TINY = ["--set", "max_episode_steps=60", "--set", "learning_starts=100", "--set", "batch_size=64",
@@ -87,6 +88,19 @@ def test_dry_run_prints_resolved_config():
     data = json.loads(result.output)
     assert data["method"] == "rot" and data["steps"] == 123 and data["n_critics"] == 1
     assert data["versions"]["stable-baselines3"] and "git_revision" in data
+    assert data["cpu"] == cpu_record()  # runs of one config part on CPUs that round differently
+
+
+def test_the_cpu_record_reads_the_first_processor(tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\ncpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\n"
+                       "flags\t\t: fpu sse2 avx2 fma\n\nprocessor\t: 1\nmodel name\t: other\n")
+    record = cpu_record(cpuinfo)
+    assert record == {"model_name": "AMD EPYC", "family": 25, "model": 1, "speed_flags": ["avx2"]}
+    assert describe_cpu(record) == "AMD EPYC (family 25 model 1; avx2)"
+    missing = cpu_record(tmp_path / "missing")
+    assert missing == {"model_name": None, "family": None, "model": None, "speed_flags": []}
+    assert describe_cpu(missing) == "unknown CPU" and describe_cpu(None) is None
 
 
 def test_protocol_presets_and_explicit_options():

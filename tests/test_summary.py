@@ -8,17 +8,21 @@ import pytest
 from koi_sb3.summary import criteria_table, judge_criteria, pool_records, summarise_runs
 
 
-def write_run(root: Path, task: str, label: str, seed: int, success: list[float]) -> Path:
+def write_run(root: Path, task: str, label: str, seed: int, success: list[float],
+              cpu: dict | None = None) -> Path:
     run = root / task / label / f"seed{seed}"
     run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"task": task, "method": label.split("[")[0], "seed": seed}))
+    config = {"task": task, "method": label.split("[")[0], "seed": seed} | ({"cpu": cpu} if cpu else {})
+    (run / "config.json").write_text(json.dumps(config))
     rows = "".join(f"{10000 * i},{s},0.0,50\n" for i, s in enumerate(success))
     (run / "evaluations.csv").write_text("step,success_rate,mean_return,episodes\n" + rows)
     return run
 
 
-def summarise(root: Path, curves: dict[tuple[str, str], list[list[float]]]) -> list[dict]:
-    groups = {key: [write_run(root, *key, seed, s) for seed, s in enumerate(seeds)] for key, seeds in curves.items()}
+def summarise(root: Path, curves: dict[tuple[str, str], list[list[float]]],
+              cpus: dict[tuple[str, str], list[dict | None]] | None = None) -> list[dict]:
+    groups = {key: [write_run(root, *key, seed, s, (cpus or {}).get(key, [None] * len(seeds))[seed])
+                    for seed, s in enumerate(seeds)] for key, seeds in curves.items()}
     return summarise_runs(groups, [10000, 20000])
 
 
@@ -94,3 +98,31 @@ def test_pooled_batches_of_seeds_equal_one_summary_of_all(tmp_path: Path) -> Non
     assert verdict.rot is not None and verdict.rot["seeds"] == 3
     with pytest.raises(ValueError, match="one task and label"):
         pool_records([first, {**last, "method": "koi"}])
+
+
+ZEN3 = {"model_name": "AMD EPYC", "family": 25, "model": 1, "speed_flags": ["avx2"]}
+ZEN5 = {"model_name": "AMD EPYC", "family": 26, "model": 2, "speed_flags": ["avx2", "avx512_bf16", "avx512f"]}
+
+
+def test_the_rot_comparison_says_whether_each_pair_ran_on_one_cpu(tmp_path: Path) -> None:
+    curves = {("door-unlock-v3", "koi"): [[0.8, 0.9], [0.8, 0.7]], ("door-unlock-v3", "rot"): [[0.8, 0.8], [0.8, 0.8]]}
+    cases = [({("door-unlock-v3", "koi"): [ZEN3, ZEN5], ("door-unlock-v3", "rot"): [ZEN3, ZEN5]}, "; on one CPU"),
+             ({("door-unlock-v3", "koi"): [ZEN3, ZEN3], ("door-unlock-v3", "rot"): [ZEN3, ZEN5]},
+              "; seed 1 on different CPUs"),
+             ({("door-unlock-v3", "koi"): [ZEN5, ZEN3], ("door-unlock-v3", "rot"): [ZEN3, ZEN5]},
+              "; seeds 0, 1 on different CPUs"),
+             ({("door-unlock-v3", "koi"): [ZEN3, None], ("door-unlock-v3", "rot"): [ZEN3, ZEN3]}, "")]
+    for number, (cpus, note) in enumerate(cases):
+        records = summarise(tmp_path / str(number), curves, cpus)
+        if number == 0:
+            assert records[0]["cpu_per_seed"] == ["AMD EPYC (family 25 model 1; avx2)",
+                                                  "AMD EPYC (family 26 model 2; avx2, avx512_bf16, avx512f)"]
+        verdict, = judge_criteria(records, "koi", "rot", tasks=["door-unlock-v3"])
+        assert verdict.rot_comparison == f"0.80 against 0.80 (seeds 0, 1{note})"
+
+
+def test_pooling_keeps_a_per_seed_list_that_only_a_later_record_has(tmp_path: Path) -> None:
+    old, = summarise(tmp_path / "old", {("door-open-v3", "rot"): [[1.0, 1.0]]})
+    del old["cpu_per_seed"]  # a results file from before CPUs were recorded
+    new, = summarise(tmp_path / "new", {("door-open-v3", "rot"): [[0.9, 1.0]]}, {("door-open-v3", "rot"): [ZEN3]})
+    assert pool_records([old, new])["cpu_per_seed"] == [None, "AMD EPYC (family 25 model 1; avx2)"]
