@@ -191,7 +191,7 @@ def compare_on_shared_seeds(koi: Mapping[str, Any], rot: Mapping[str, Any]) -> t
         koi_mean = float(np.mean([m for i, m in zip(koi_ids, koi_means, strict=True) if i in shared]))
         rot_mean = float(np.mean([m for i, m in zip(rot_ids, rot_means, strict=True) if i in shared]))
         seeds = ", ".join(str(i) for i in shared) + _cpu_note(koi, rot, shared)
-        return koi_mean > rot_mean, f"{koi_mean:.2f} against {rot_mean:.2f} (seeds {seeds})"
+        return koi_mean > rot_mean, f"{_against(koi_mean, rot_mean)} (seeds {seeds})"
     koi_mean, rot_mean = koi["mean_success"]["mean"], rot["mean_success"]["mean"]
 
     def count(seeds: int) -> str:
@@ -200,7 +200,20 @@ def compare_on_shared_seeds(koi: Mapping[str, Any], rot: Mapping[str, Any]) -> t
     if koi["seeds"] != rot["seeds"]:
         return None, (f"not judged: KOI {koi_mean:.2f} over {count(koi['seeds'])}, ROT {rot_mean:.2f} over "
                       f"{count(rot['seeds'])}, seed ids not all recorded")
-    return bool(koi_mean > rot_mean), f"{koi_mean:.2f} against {rot_mean:.2f} ({count(koi['seeds'])} each)"
+    return bool(koi_mean > rot_mean), f"{_against(koi_mean, rot_mean)} ({count(koi['seeds'])} each)"
+
+
+def _against(koi_mean: float, rot_mean: float) -> str:
+    """"0.41 against 0.38", with a third or fourth decimal where two would show a difference as a tie.
+
+    Example:
+        >>> _against(0.9994, 0.9964), _against(0.41, 0.38), _against(1.0, 1.0)
+        ('0.999 against 0.996', '0.41 against 0.38', '1.00 against 1.00')
+    """
+    digits = 2
+    while digits < 4 and koi_mean != rot_mean and f"{koi_mean:.{digits}f}" == f"{rot_mean:.{digits}f}":
+        digits += 1
+    return f"{koi_mean:.{digits}f} against {rot_mean:.{digits}f}"
 
 
 def _cpu_note(koi: Mapping[str, Any], rot: Mapping[str, Any], shared: Sequence[Any]) -> str:

@@ -63,6 +63,9 @@ def test_ahead_of_rot_is_judged_on_the_seeds_both_have(tmp_path: Path) -> None:
     assert verdict.rot_comparison.endswith("over 1 seed, ROT 0.20 over 2 seeds, seed ids not all recorded")
     verdict, = judge_criteria([{**old[0], "method": "rot"}, old[0]], "koi", "rot", tasks=["bin-picking-v3"])
     assert verdict.ahead_of_rot is False and verdict.rot_comparison == "0.27 against 0.27 (3 seeds each)"
+    near = {**old[1], "mean_success": {"mean": 0.8 / 3 - 0.001, "std": 0.0}, "seeds": 3}  # a tie at two decimals
+    verdict, = judge_criteria([old[0], near], "koi", "rot", tasks=["bin-picking-v3"])
+    assert verdict.ahead_of_rot is True and verdict.rot_comparison == "0.267 against 0.266 (3 seeds each)"
 
 
 def test_the_record_with_most_seeds_is_judged(tmp_path: Path) -> None:
