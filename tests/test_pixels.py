@@ -172,9 +172,12 @@ def pixel_cartpole(include_state=False, size=16):
     return PixelObservation(env, stack=3, image_size=size, include_state=include_state)
 
 
-def pixel_cartpole_demo(include_state=False, size=16):
+def pixel_cartpole_demo(include_state=False, size=16, offset=0.0):
+    """The expert's 20 steps from ``reset(seed=0)``, the cart moved ``offset`` along the track first."""
     state_env = ContinuousCartPole(max_steps=20, render_mode="rgb_array")
-    observation, _ = state_env.reset(seed=0)
+    state_env.reset(seed=0)
+    state_env.state[0] += offset
+    observation = state_env.state.astype(np.float32)
     observations, actions, frames = [observation], [], [state_env.render()]
     for _ in range(20):
         action = expert_action(observation)
@@ -241,7 +244,11 @@ def test_bc_on_image_demos_lowers_the_demo_loss_and_trains_the_encoder():
 
 def test_learned_reward_uses_a_frozen_copy_refreshed_on_schedule():
     env = pixel_cartpole()
-    demo = pixel_cartpole_demo()
+    # The demo's cart a metre off centre: no frame of the learner's episodes equals one of the demo's (it
+    # starts within 0.05 of the centre, and full force for all 20 steps moves the cart about 0.73), so every
+    # step's cost is > 0. From the centre, the expert's and the learner's 16-pixel frames could all be one
+    # picture, whose rewards are all 0 (seen in session 23, on an AMD EPYC Zen 3 with AVX2 only).
+    demo = pixel_cartpole_demo(offset=1.0)
     reward = LearnedOTReward([demo.observations], env.observation_space, refresh_every=30)
     model = KOIDDPG("CnnPolicy", env, demos=[demo], learned_reward=reward, learning_starts=25, batch_size=8,
                     seed=0, train_freq=1, device="cpu")
