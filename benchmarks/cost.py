@@ -35,17 +35,16 @@ import numpy as np
 
 from koi_sb3.episode_rewards import EpisodeRewards
 from koi_sb3.precision import native_bf16
-from koi_sb3.run_dir import cpu_record
+from koi_sb3.run_dir import cpu_record, describe_cpu
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
 
 
 def machine() -> str:
-    cpuinfo = Path("/proc/cpuinfo")
-    lines = cpuinfo.read_text().splitlines() if cpuinfo.exists() else []
-    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown CPU")
-    return f"{platform.machine()}, {os.cpu_count()} cores ({model}), Python {platform.python_version()}"
+    """This machine for a results file: architecture, cores, the CPU (:func:`koi_sb3.run_dir.describe_cpu`), Python."""
+    cpu = describe_cpu(cpu_record())
+    return f"{platform.machine()}, {os.cpu_count()} cores ({cpu}), Python {platform.python_version()}"
 
 
 def speed_flags() -> list[str]:

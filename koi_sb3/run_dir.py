@@ -40,8 +40,7 @@ from koi_sb3.config import TrainConfig, config_from_json, dumps
 
 __all__ = ["CHECKPOINT", "REPLAY_BUFFER", "SPEED_FLAGS", "clear_unstarted_run", "cpu_record", "describe_cpu",
            "kept_checkpoint_path", "load_run_config", "make_logger", "resolved_config_json", "run_metadata",
-           "save_checkpoint", "write_config",
-           "write_final_model"]
+           "save_checkpoint", "write_config", "write_final_model"]
 
 CHECKPOINT = Path("checkpoints") / "latest.zip"
 REPLAY_BUFFER = Path("checkpoints") / "latest_replay_buffer.pkl"
