@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import shlex
 import sys
 import time
@@ -27,9 +28,8 @@ from typing import Any
 for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
-from cost import machine  # noqa: E402 (benchmarks/ is the script's folder)
-
 from koi_sb3.config import TrainConfig  # noqa: E402
+from koi_sb3.run_dir import cpu_record, describe_cpu  # noqa: E402
 from koi_sb3.summary import format_steps, report_steps_for  # noqa: E402
 from koi_sb3.sweep import RunOutcome, SweepRun, run_sweep  # noqa: E402
 
@@ -135,7 +135,7 @@ def report(run_dirs: list[Path], steps: int, name: str, overrides: dict[str, Any
     plot_learning_curves(run_dirs, figure, figure.with_suffix(".csv"), label_of=lambda d, c: d.parent.name)
     payload = {
         "command": "python " + shlex.join(sys.argv),
-        "machine": machine(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {describe_cpu(cpu_record())}",
         "date": time.strftime("%Y-%m-%d"), "wall_seconds": round(wall), "overrides": {k: str(v) for k, v in
                                                                                      overrides.items()},
         "results": results,
