@@ -23,8 +23,10 @@ def test_committed_without_outputs(path):
 # The first notebook runs by default; the others (10 s to a minute each) with the slow tests.
 @pytest.mark.parametrize("path", [p if p.stem == "01_key_states" else pytest.param(p, marks=pytest.mark.slow)
                                   for p in NOTEBOOKS], ids=lambda p: p.stem)
-def test_runs_top_to_bottom(path, tmp_path):
+def test_runs_top_to_bottom(path, tmp_path, monkeypatch):
     from nbclient import NotebookClient
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))  # the kernel's tempfile.mkdtemp() lands here, not in /tmp
 
     notebook = nbformat.read(path, as_version=4)
     NotebookClient(notebook, timeout=600, kernel_name="python3",
