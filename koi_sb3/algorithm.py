@@ -53,11 +53,13 @@ from koi_sb3.choices import (
     BC_WEIGHT_MODES,
     CONSERVATIVE_FORMS,
     MARGIN_FLOORS,
+    MARGIN_PROBES,
     PRECISIONS,
     BCLossForm,
     BCWeightMode,
     ConservativeForm,
     MarginFloor,
+    MarginProbes,
     Precision,
     check_choice,
 )
@@ -190,6 +192,13 @@ class KOIDDPG(DDPG):
             (no margin), so that the actor's choices keep being measured while the margin would
             shut them out (0: never; without such episodes a margin that has shut the actor out
             keeps its last value for the rest of the run, measured on drawer-close).
+        margin_probes: with ``"calibrated"``, what those probe episodes are. ``"ibrl"``: IBRL's rule, and the
+            margin is measured on the executed steps of every episode in the window. ``"pure"``: one proposal
+            plays the whole episode, the actor's and BC's in turn, and the margin is measured on those
+            episodes alone, so each step's return is that of the policy that chose its action (in a mixed
+            episode a BC step's return includes the actor's later steps, which spreads the actor's excess
+            over both kinds of step; docs/benchmarks.md, "The early door-open dip"). Not in IBRL or the
+            public code.
         precision: ``"fp32"``, ``"bf16"`` (autocast of the actor's and critic's forward passes in
             updates and BC pretraining; weights, optimiser state, targets, losses and the Q-filter
             comparison stay fp32) or ``"auto"`` (bf16 only where the device has native bf16: see
@@ -244,6 +253,7 @@ class KOIDDPG(DDPG):
         proposal_margin_episodes: int = 20,
         margin_probe_every: int = 4,
         margin_floor: MarginFloor = "none",
+        margin_probes: MarginProbes = "ibrl",
         precision: Precision = "fp32",
         success_bonus: float = 0.0,
         reward_info_key: str | None = REWARD_INFO_KEY,
@@ -304,6 +314,11 @@ class KOIDDPG(DDPG):
                              f"proposal_margin='calibrated', got {proposal_margin!r}")
         if margin_probe_every < 0:
             raise ValueError(f"`margin_probe_every` must be >= 0, got {margin_probe_every}")
+        check_choice("margin_probes", margin_probes, MARGIN_PROBES)
+        if margin_probes == "pure" and not (calibrated and margin_probe_every):
+            raise ValueError("`margin_probes='pure'` measures the calibrated margin on its probe episodes: it needs "
+                             f"proposal_margin='calibrated' and margin_probe_every >= 1, got {proposal_margin!r} "
+                             f"and {margin_probe_every}")
         if not 1 <= proposal_margin_episodes <= 20:
             raise ValueError(f"`proposal_margin_episodes` must be in [1, 20] (the buffer keeps the last 20 "
                              f"episodes), got {proposal_margin_episodes}")
@@ -367,6 +382,7 @@ class KOIDDPG(DDPG):
         self.proposal_margin_episodes = proposal_margin_episodes
         self.margin_probe_every = margin_probe_every
         self.margin_floor = margin_floor
+        self.margin_probes = margin_probes
         # The margin in use (a measured one starts at IBRL's 0) and what the last calibration saw.
         self.margin = 0.0 if calibrated else float(proposal_margin)
         self.margin_record: dict[str, float] = {}
@@ -418,7 +434,8 @@ class KOIDDPG(DDPG):
         self.demo_observations = th.zeros((0, obs_dim), device=self.device)
         self.demo_states = th.zeros((0, obs_dim), device=self.device)  # every state, the last ones too
         self.demo_actions = th.zeros((0, act_dim), device=self.device)
-        # Per replay slot: 1 where BC's proposal acted, 0 the actor's, -1 no choice or unknown (the calibrated
+        # Per replay slot: 1 where BC's proposal acted, 0 the actor's, 3 and 2 the same in a pure margin probe
+        # (``margin_probes="pure"``), -1 no choice or unknown (the calibrated
         # margin's; like the buffer's other per-slot records it is not saved with the model, and a resumed run
         # refills it).
         self.bc_chosen = np.full((self.buffer_size, self.n_envs), -1, dtype=np.int8)
@@ -728,14 +745,18 @@ class KOIDDPG(DDPG):
             if calibrating:
                 self._last_choice = np.full(len(actions), -1, dtype=np.int8)
             return actions
+        pure = self._pure_probe_proposal()
         if self.return_gate and not (self._probing or self.actor_gate_open):
             use_bc = th.ones((len(actions), 1), dtype=th.bool, device=actions.device)
+        elif pure is not None:
+            use_bc = th.full((len(actions), 1), pure == 1, dtype=th.bool, device=actions.device)
         else:
             margin = 0.0 if self._acting and self._margin_probe_episode() else self.margin
             q_bc, q_policy = self._q_of_both(observations, bc_actions, actions)
             use_bc = q_bc + margin > q_policy
         if calibrating:
-            self._last_choice = th.where(same, -1, use_bc[:, 0].to(th.int8)).cpu().numpy()
+            choice = use_bc[:, 0].to(th.int8) + (0 if pure is None else 2)
+            self._last_choice = th.where(same, -1, choice).cpu().numpy()
         return th.where(use_bc, bc_actions, actions)
 
     def predict(self, observation: np.ndarray | dict[str, np.ndarray], state: tuple[np.ndarray, ...] | None = None,
@@ -910,9 +931,10 @@ class KOIDDPG(DDPG):
         those where BC's did (steps where the two proposals were the same action, as until the actor's
         first update, count for neither: no choice was made there), floored at 0 (with
         ``margin_floor="bc-gap"``, at BC's mean gap if that is larger); it stays as it was while either has
-        fewer than ``min_steps`` steps in the window.
+        fewer than ``min_steps`` steps in the window. With ``margin_probes="pure"`` only the steps of the
+        window's pure probe episodes count, the actor's probes for the actor and BC's for BC.
         ``margin_record`` (logged as ``proposals/*``) keeps ``margin``, ``gap_actor``, ``gap_bc`` and
-        ``actor_share``, the share of those steps where the actor's proposal acted.
+        ``actor_share``, the share of the window's steps with a choice where the actor's proposal acted.
 
         Example:
             >>> model.calibrate_proposal_margin() >= 0  # doctest: +SKIP
@@ -920,7 +942,10 @@ class KOIDDPG(DDPG):
         """
         buffer = self.replay_buffer
         assert isinstance(buffer, EpisodeRewardReplayBuffer)
-        gaps: dict[int, list[np.ndarray]] = {0: [], 1: []}
+        # The kinds of step measured (bc_chosen's codes): every episode's, or the pure probes' alone.
+        actor_kind, bc_kind = (2, 3) if self.margin_probes == "pure" else (0, 1)
+        gaps: dict[int, list[np.ndarray]] = {actor_kind: [], bc_kind: []}
+        acted: list[np.ndarray] = []
         with th.no_grad():
             for episode in buffer.recent_episodes(self.proposal_margin_episodes):
                 rows = np.asarray(episode.rows)
@@ -939,8 +964,10 @@ class KOIDDPG(DDPG):
                     returns += self.gamma ** (len(rows) - np.arange(len(rows))) * end_value
                 for kind in gaps:
                     gaps[kind].append((q - returns)[chosen == kind])
-        actor, bc = (np.concatenate(gaps[kind]) if gaps[kind] else np.zeros(0) for kind in (0, 1))
-        record = {"actor_share": len(actor) / max(len(actor) + len(bc), 1)}
+                acted.append(chosen[chosen >= 0])
+        actor, bc = (np.concatenate(gaps[kind]) if gaps[kind] else np.zeros(0) for kind in (actor_kind, bc_kind))
+        choices = np.concatenate(acted) if acted else np.zeros(0, dtype=np.int8)
+        record = {"actor_share": float((choices % 2 == 0).mean()) if len(choices) else 0.0}  # on every step
         if len(actor) >= min_steps and len(bc) >= min_steps:
             record.update(gap_actor=float(actor.mean()), gap_bc=float(bc.mean()))
             floor = max(0.0, record["gap_bc"]) if self.margin_floor == "bc-gap" else 0.0
@@ -1101,6 +1128,13 @@ class KOIDDPG(DDPG):
     def _margin_probe_episode(self) -> bool:
         """Whether the episode being played is one of the ``margin_probe_every`` (calibrated margin only)."""
         return self.proposal_margin == "calibrated" and self._every_kth_episode(self.margin_probe_every)
+
+    def _pure_probe_proposal(self) -> int | None:
+        """In a pure margin probe being played (``margin_probes="pure"``), the proposal that plays it: 0 the actor
+        (odd-numbered probes), 1 BC (even-numbered); None in any other episode, and when not acting."""
+        if not (self._acting and self.margin_probes == "pure" and self._margin_probe_episode()):
+            return None
+        return 0 if (self._episode_num + 1) // self.margin_probe_every % 2 else 1
 
     def _noiseless_episode(self) -> bool:
         """Whether the episode being played (or just ended) is one of the ``noiseless_episode_every``."""

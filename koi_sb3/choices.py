@@ -37,6 +37,7 @@ PixelRewardFeatures = Literal["target-encoder", "random-encoder", "raw"]
 NetShape = Literal["sb3", "public-code"]
 ConservativeForm = Literal["cql", "cal-ql"]
 MarginFloor = Literal["none", "bc-gap"]
+MarginProbes = Literal["ibrl", "pure"]
 
 BC_WEIGHT_MODES: tuple[BCWeightMode, ...] = get_args(BCWeightMode)
 BC_LOSS_FORMS: tuple[BCLossForm, ...] = get_args(BCLossForm)
@@ -51,6 +52,7 @@ DEMO_LENGTHS: tuple[DemoLength, ...] = get_args(DemoLength)
 NETWORKS: tuple[NetShape, ...] = get_args(NetShape)
 CONSERVATIVE_FORMS: tuple[ConservativeForm, ...] = get_args(ConservativeForm)
 MARGIN_FLOORS: tuple[MarginFloor, ...] = get_args(MarginFloor)
+MARGIN_PROBES: tuple[MarginProbes, ...] = get_args(MarginProbes)
 PIXEL_REWARD_FEATURES: tuple[PixelRewardFeatures, ...] = get_args(PixelRewardFeatures)
 
 

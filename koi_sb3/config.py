@@ -23,6 +23,7 @@ from koi_sb3.choices import (
     DEMO_LENGTHS,
     FEATURES,
     MARGIN_FLOORS,
+    MARGIN_PROBES,
     MARGINAL_PRESETS,
     MOTION_SOURCES,
     NETWORKS,
@@ -38,6 +39,7 @@ from koi_sb3.choices import (
     Features,
     MarginalPreset,
     MarginFloor,
+    MarginProbes,
     MotionSource,
     NetShape,
     ObservationMode,
@@ -246,6 +248,10 @@ class TrainConfig:
     margin_probe_every: int = 4
     """With the calibrated margin, every k-th training episode acts with IBRL's rule (no margin), so the actor's
     choices keep being measured (0: never)."""
+    margin_probes: MarginProbes = "ibrl"
+    """ibrl | pure: the margin's probe episodes act with IBRL's rule and the margin is measured on every episode
+    (ibrl), or each probe is played by one proposal alone, the actor's and BC's in turn, and the margin is
+    measured on the probes alone (pure; not in IBRL or the public code)."""
     gradient_steps: int = 1
     """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0
@@ -304,6 +310,11 @@ class TrainConfig:
         if self.margin_floor != "none" and self.proposal_margin != "calibrated":
             raise ValueError(f"margin_floor={self.margin_floor} floors the calibrated margin: it needs "
                              f"proposal_margin=calibrated, got {self.proposal_margin!r}")
+        check_choice("margin_probes", self.margin_probes, MARGIN_PROBES)
+        if self.margin_probes == "pure" and not (self.proposal_margin == "calibrated" and self.margin_probe_every):
+            raise ValueError("margin_probes=pure measures the calibrated margin on its probe episodes: it needs "
+                             f"proposal_margin=calibrated and margin_probe_every >= 1, got {self.proposal_margin!r} "
+                             f"and {self.margin_probe_every}")
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
         check_choice("demo_length", self.demo_length, DEMO_LENGTHS)

@@ -822,6 +822,55 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
         KOIDDPG("MlpPolicy", env, proposal_margin="calibrated", **SMALL)
 
 
+def test_pure_margin_probes_play_one_proposal_each_and_alone_set_the_margin(cartpole_demo):
+    shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
+                    bc_proposals=True, proposal_margin="calibrated", margin_probes="pure", margin_probe_every=2,
+                    proposal_margin_episodes=20, learning_starts=10_000, batch_size=16, buffer_size=2000, seed=0,
+                    **shapes)
+    linear_opposite_policies(model)  # the two proposals differ on every state; Q(s, pi) - Q(s, pi_bc) <= 2
+    model.margin = 100.0  # outside the probes BC's proposal acts everywhere
+    model.learn(200)
+    episodes = model.replay_buffer.recent_episodes(20)
+    assert 8 <= len(episodes) < 20  # every finished episode of the run, the first one included
+    for number, episode in enumerate(episodes):
+        codes = model.bc_chosen[episode.rows, 0]
+        probe = (number + 1) % 2 == 0  # every 2nd episode; the probes alternate actor, BC, actor, ...
+        expected = (2 if (number + 1) // 2 % 2 else 3) if probe else 1
+        assert (codes == expected).all(), (number, codes)
+
+    buffer = model.replay_buffer
+    rows = np.concatenate([e.rows for e in episodes])
+    codes = model.bc_chosen[rows, 0]
+    returns = buffer.returns_to_go_at(rows, np.zeros(len(rows), dtype=np.int64))[:, 0]
+    with th.no_grad():  # Q = 0 everywhere (the end values too): each gap is minus the return the step got
+        for critic in (model.critic, model.critic_target):
+            critic.q_networks[0][0].weight.zero_()
+    # Only the pure probes count: the actor's probes against BC's, not BC's steps of the other episodes.
+    expected = max(0.0, float(returns[codes == 3].mean() - returns[codes == 2].mean()))
+    assert model.calibrate_proposal_margin(min_steps=20) == pytest.approx(expected, abs=1e-5)
+    assert model.margin_record["gap_bc"] == pytest.approx(-float(returns[codes == 3].mean()), abs=1e-5)
+    assert model.margin_record["actor_share"] == pytest.approx(float((codes == 2).mean()))
+
+    linear_opposite_policies(model)
+    states = th.zeros((1, 4))
+    states[0, 0] = 0.5  # Q(s, pi(s)) - Q(s, pi_bc(s)) = 0.92, under the margin of 100
+    model.margin_probes, model.margin, model._episode_num = "pure", 100.0, 1  # the 2nd episode: the actor's probe
+    with th.no_grad():
+        model._acting = True
+        assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[0.5]])))
+        model._acting = False  # evaluation and targets keep the margin in every episode
+        assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[-0.5]])))
+
+    env = wrapped_cartpole(cartpole_demo)
+    for bad, match in (({"proposal_margin": "calibrated", "margin_probes": "bogus"}, "unknown margin_probes 'bogus'"),
+                       ({"proposal_margin": 0.5, "margin_probes": "pure"}, "needs proposal_margin='calibrated'"),
+                       ({"proposal_margin": "calibrated", "margin_probes": "pure", "margin_probe_every": 0},
+                        "margin_probe_every >= 1, got 'calibrated' and 0")):
+        with pytest.raises(ValueError, match=match):
+            KOIDDPG("MlpPolicy", env, bc_proposals=True, **bad, **SMALL)
+
+
 def test_set_training_mode_skips_the_walk_only_when_actor_and_critic_are_already_in_that_mode(cartpole_demo,
                                                                                             monkeypatch):
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)

@@ -179,6 +179,11 @@ def test_meta_world_defaults_of_sessions_11_and_13_apply_to_state_runs_only():
     assert replace(paper, margin_floor="bc-gap").margin_floor == "bc-gap"
     with pytest.raises(ValueError, match="margin_floor=bc-gap floors the calibrated margin: it needs proposal_margin"):
         replace(fixed, margin_floor="bc-gap")  # the fixed-variation preset's margin is 0
+    assert replace(paper, margin_probes="pure").margin_probes == "pure"
+    with pytest.raises(ValueError, match="margin_probes=pure measures the calibrated margin on its probe episodes"):
+        replace(fixed, margin_probes="pure")
+    with pytest.raises(ValueError, match="unknown margin_probes 'mixed'; choose one of ibrl, pure"):
+        replace(paper, margin_probes="mixed")
     assert native.proposal_margin == 0.0 and learner_inputs(native)(np.zeros(3)).shape == (3,)
 
 
