@@ -191,7 +191,8 @@ class KOIDDPG(DDPG):
         margin_probe_every: with ``"calibrated"``, every k-th training episode acts with IBRL's rule
             (no margin), so that the actor's choices keep being measured while the margin would
             shut them out (0: never; without such episodes a margin that has shut the actor out
-            keeps its last value for the rest of the run, measured on drawer-close).
+            keeps its last value for the rest of the run, measured on drawer-close; ``margin_probes`` says
+            what the probes play).
         margin_probes: with ``"calibrated"``, what those probe episodes are. ``"ibrl"``: IBRL's rule, and the
             margin is measured on the executed steps of every episode in the window. ``"pure"``: one proposal
             plays the whole episode, the actor's and BC's in turn, and the margin is measured on those
