@@ -7,9 +7,10 @@
 Each NAME is docs/results/NAME.json (or a path to a .json file). KOI's runs are the records labelled
 --koi, ROT's those labelled --rot; BC is each KOI run's step-0 evaluation. With --pool, records of
 one task and label from several files are pooled as disjoint seeds (give each seed in one file only).
-Prints a markdown table (koi_sb3.summary.criteria_table) and a one-line count. Where both runs of a
-seed recorded their CPU (config.json's ``cpu``), the ahead-of-ROT cell says whether each pair ran on one
-CPU: on another instruction set the same seed starts from a different BC policy.
+Prints a markdown table (koi_sb3.summary.criteria_table) and a one-line count. The ahead-of-ROT cell
+says whether each seed's pair started from one BC policy ("one BC": the step-0 evaluations returned the
+same to every digit; results files from session 25 on keep that return) or, for older files, whether
+both ran on one CPU (config.json's ``cpu``): on another instruction set a seed can start from another BC.
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ Example:
 
 from __future__ import annotations
 
+import csv
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,7 +50,9 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
     seeds), steps to 50% and 80% per seed, and the BC level, largest fall below it and final minus it per seed.
     ``seed_ids`` (each run's config.json ``seed``, None where it has none) and ``mean_success_per_seed`` let
     two records be compared on the seeds both have (:func:`judge_criteria`); ``cpu_per_seed`` names the CPU
-    each ran on (:func:`koi_sb3.run_dir.describe_cpu`; None for runs that did not record it).
+    each ran on (:func:`koi_sb3.run_dir.describe_cpu`; None for runs that did not record it), and
+    ``bc_return_per_seed`` the step-0 evaluation's mean return (None without one): two runs whose BC
+    evaluations return the same to every digit started from one BC policy, whatever CPU they ran on.
 
     Runs with no evaluation yet are left out. A run shorter than a report step repeats its last evaluation there
     (``last_step`` says how far each got).
@@ -58,7 +61,7 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
 
     results = []
     for (task, label), run_dirs in sorted(groups.items()):
-        runs, seed_ids, cpus = [], [], []
+        runs, seed_ids, cpus, bc_returns = [], [], [], []
         for run_dir in run_dirs:
             if not (Path(run_dir) / "evaluations.csv").is_file():
                 continue
@@ -67,6 +70,7 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
                 runs.append((steps, success))
                 seed_ids.append(config.get("seed"))
                 cpus.append(describe_cpu(config.get("cpu")))
+                bc_returns.append(_step_zero_return(Path(run_dir)))
         if not runs:
             continue
         at = {}
@@ -83,12 +87,22 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
             "task": task, "method": label, "seeds": len(runs), "success_at": at,
             "mean_success": {"mean": float(np.mean(per_seed_mean)), "std": float(np.std(per_seed_mean))},
             "seed_ids": seed_ids, "mean_success_per_seed": per_seed_mean, "cpu_per_seed": cpus,
+            "bc_return_per_seed": bc_returns,
             "steps_to_50": [steps_to(s, v, 0.5) for s, v in runs],
             "steps_to_80": [steps_to(s, v, 0.8) for s, v in runs],
             "last_step": [int(s[-1]) for s, _ in runs], "bc_success": bc_level,
             "worst_drop_below_bc": worst_drop, "final_minus_bc": final_minus_bc,
         })
     return results
+
+
+def _step_zero_return(run_dir: Path) -> float | None:
+    """The mean return of a run's step-0 (BC) evaluation, as evaluations.csv has it, or None."""
+    with (run_dir / "evaluations.csv").open() as rows:
+        for row in csv.DictReader(rows):
+            if float(row["step"]) == 0 and row.get("mean_return"):
+                return float(row["mean_return"])
+    return None
 
 
 def format_steps(values: Sequence[int | None]) -> str:
@@ -190,7 +204,7 @@ def compare_on_shared_seeds(koi: Mapping[str, Any], rot: Mapping[str, Any]) -> t
             return None, f"not judged: no seed in common (KOI {sorted(koi_ids)}, ROT {sorted(rot_ids)})"
         koi_mean = float(np.mean([m for i, m in zip(koi_ids, koi_means, strict=True) if i in shared]))
         rot_mean = float(np.mean([m for i, m in zip(rot_ids, rot_means, strict=True) if i in shared]))
-        seeds = ", ".join(str(i) for i in shared) + _cpu_note(koi, rot, shared)
+        seeds = ", ".join(str(i) for i in shared) + _pairing_note(koi, rot, shared)
         return koi_mean > rot_mean, f"{_against(koi_mean, rot_mean)} (seeds {seeds})"
     koi_mean, rot_mean = koi["mean_success"]["mean"], rot["mean_success"]["mean"]
 
@@ -216,23 +230,34 @@ def _against(koi_mean: float, rot_mean: float) -> str:
     return f"{koi_mean:.{digits}f} against {rot_mean:.{digits}f}"
 
 
-def _cpu_note(koi: Mapping[str, Any], rot: Mapping[str, Any], shared: Sequence[Any]) -> str:
-    """"; on one CPU" or "; seeds 1, 2 on different CPUs" where both records name each shared seed's CPU.
+def _pairing_note(koi: Mapping[str, Any], rot: Mapping[str, Any], shared: Sequence[Any]) -> str:
+    """Whether each shared seed's KOI and ROT runs started from one BC policy: "; one BC" or "; seed 2 from
+    different BCs" where both records have each seed's step-0 return (equal to every digit: one BC), else
+    "; on one CPU" or "; seeds 1, 2 on different CPUs" where both name each seed's CPU, else "".
 
-    Runs of one seed on CPUs with other instruction sets start from different BC policies (the kernels
-    round differently), so only same-CPU pairs compare like for like.
+    Runs of one seed on CPUs with other instruction sets can start from different BC policies (the kernels
+    round differently), so only pairs from one BC compare like for like.
+
+    Example:
+        >>> koi = {"seeds": 2, "seed_ids": [0, 1], "bc_return_per_seed": [12.5, 30.25]}
+        >>> _pairing_note(koi, {**koi, "bc_return_per_seed": [12.5, 31.0]}, [0, 1])
+        '; seed 1 from different BCs'
     """
-    def cpu_of(record: Mapping[str, Any]) -> dict[Any, str | None]:
-        cpus = record.get("cpu_per_seed") or [None] * record["seeds"]
-        return dict(zip(record["seed_ids"], cpus, strict=True))
+    def per_seed(record: Mapping[str, Any], key: str) -> dict[Any, Any]:
+        return dict(zip(record["seed_ids"], record.get(key) or [None] * record["seeds"], strict=True))
 
-    koi_cpu, rot_cpu = cpu_of(koi), cpu_of(rot)
-    if any(koi_cpu[i] is None or rot_cpu[i] is None for i in shared):
-        return ""
-    different = [str(i) for i in shared if koi_cpu[i] != rot_cpu[i]]
-    if not different:
-        return "; on one CPU"
-    return f"; seed{'s' if len(different) > 1 else ''} {', '.join(different)} on different CPUs"
+    def differing(what: str, same: str, other: str) -> str | None:
+        koi_of, rot_of = per_seed(koi, what), per_seed(rot, what)
+        if any(koi_of[i] is None or rot_of[i] is None for i in shared):
+            return None
+        different = [str(i) for i in shared if koi_of[i] != rot_of[i]]
+        if not different:
+            return f"; {same}"
+        return f"; seed{'s' if len(different) > 1 else ''} {', '.join(different)} {other}"
+
+    by_bc = differing("bc_return_per_seed", "one BC", "from different BCs")
+    by_cpu = differing("cpu_per_seed", "on one CPU", "on different CPUs")
+    return by_bc if by_bc is not None else by_cpu or ""
 
 
 def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_label: str,

@@ -9,12 +9,14 @@ from koi_sb3.summary import criteria_table, judge_criteria, pool_records, summar
 
 
 def write_run(root: Path, task: str, label: str, seed: int, success: list[float],
-              cpu: dict | None = None) -> Path:
+              cpu: dict | None = None, bc_return: float | None = None) -> Path:
+    """A run in koi-sb3 train's layout; its step-0 return is left blank (no BC identity to compare) unless given."""
     run = root / task / label / f"seed{seed}"
     run.mkdir(parents=True)
     config = {"task": task, "method": label.split("[")[0], "seed": seed} | ({"cpu": cpu} if cpu else {})
     (run / "config.json").write_text(json.dumps(config))
-    rows = "".join(f"{10000 * i},{s},0.0,50\n" for i, s in enumerate(success))
+    step_zero = "" if bc_return is None else repr(bc_return)
+    rows = "".join(f"{10000 * i},{s},{step_zero if i == 0 else 0.0},50\n" for i, s in enumerate(success))
     (run / "evaluations.csv").write_text("step,success_rate,mean_return,episodes\n" + rows)
     return run
 
@@ -122,6 +124,23 @@ def test_the_rot_comparison_says_whether_each_pair_ran_on_one_cpu(tmp_path: Path
                                                   "AMD EPYC (family 26 model 2; avx2, avx512_bf16, avx512f)"]
         verdict, = judge_criteria(records, "koi", "rot", tasks=["door-unlock-v3"])
         assert verdict.rot_comparison == f"0.80 against 0.80 (seeds 0, 1{note})"
+
+
+def test_the_rot_comparison_says_whether_each_pair_started_from_one_bc(tmp_path: Path) -> None:
+    """Equal step-0 returns mean one BC policy even across CPUs (two AMD EPYCs computed one BC for door-open
+    seed 2); they decide over the CPU names, which are the fallback."""
+    task = "door-open-v3"
+    koi = [write_run(tmp_path, task, "koi", seed, [0.82, 0.9], ZEN3, bc_return=r)
+           for seed, r in enumerate([2345.2492505822183, 118.79291152199139])]
+    rot = [write_run(tmp_path, task, "rot", seed, [0.82, 0.5], ZEN5, bc_return=r)
+           for seed, r in enumerate([2345.2492505822183, 118.7929115219914])]  # seed 1: one digit off
+    records = summarise_runs({(task, "koi"): koi, (task, "rot"): rot}, [10000])
+    assert records[0]["bc_return_per_seed"] == [2345.2492505822183, 118.79291152199139]
+    verdict, = judge_criteria(records, "koi", "rot", tasks=[task])
+    assert verdict.rot_comparison == "0.86 against 0.66 (seeds 0, 1; seed 1 from different BCs)"
+    seed_zero = [{**r, "seeds": 1, **{k: v[:1] for k, v in r.items() if isinstance(v, list)}} for r in records]
+    verdict, = judge_criteria(seed_zero, "koi", "rot", tasks=[task])
+    assert verdict.rot_comparison == "0.86 against 0.66 (seeds 0; one BC)"
 
 
 def test_pooling_keeps_a_per_seed_list_that_only_a_later_record_has(tmp_path: Path) -> None:
