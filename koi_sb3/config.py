@@ -248,10 +248,11 @@ class TrainConfig:
     margin_probe_every: int = 4
     """With the calibrated margin, every k-th training episode is a probe, by default acting with IBRL's rule (no
     margin), so the actor's choices keep being measured (0: never; margin_probes says what the probes play)."""
-    margin_probes: MarginProbes = "ibrl"
-    """ibrl | pure: the margin's probe episodes act with IBRL's rule and the margin is measured on every episode
-    (ibrl), or each probe is played by one proposal alone, the actor's and BC's in turn, and the margin is
-    measured on the probes alone (pure; not in IBRL or the public code)."""
+    margin_probes: MarginProbes | Literal["auto"] = "auto"
+    """ibrl | pure | auto: the margin's probe episodes act with IBRL's rule and the margin is measured on every
+    episode (ibrl), or each probe is played by one proposal alone, the actor's and BC's in turn, and the margin is
+    measured on the probes alone (pure; not in IBRL or the public code); auto: pure for state observations with
+    the calibrated margin (the Meta-World default since session 26, docs/benchmarks.md), ibrl otherwise."""
     gradient_steps: int = 1
     """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
     critic_warmup_steps: int = 0
@@ -310,7 +311,7 @@ class TrainConfig:
         if self.margin_floor != "none" and self.proposal_margin != "calibrated":
             raise ValueError(f"margin_floor={self.margin_floor} floors the calibrated margin: it needs "
                              f"proposal_margin=calibrated, got {self.proposal_margin!r}")
-        check_choice("margin_probes", self.margin_probes, MARGIN_PROBES)
+        check_choice("margin_probes", self.margin_probes, ("auto", *MARGIN_PROBES))
         if self.margin_probes == "pure" and not (self.proposal_margin == "calibrated" and self.margin_probe_every):
             raise ValueError("margin_probes=pure measures the calibrated margin on its probe episodes: it needs "
                              f"proposal_margin=calibrated and margin_probe_every >= 1, got {self.proposal_margin!r} "
@@ -349,6 +350,18 @@ class TrainConfig:
             minimum = 0 if name in ("steps", "bc_steps", "torch_threads") else 1
             if getattr(self, name) < minimum:
                 raise ValueError(f"`{name}` must be >= {minimum}, got {getattr(self, name)}")
+
+    def margin_probe_mode(self) -> Literal["ibrl", "pure"]:
+        """What the calibrated margin's probe episodes play: ``margin_probes`` with ``auto`` resolved.
+
+        Example:
+            >>> TrainConfig().margin_probe_mode(), TrainConfig(obs="pixels").margin_probe_mode()
+            ('pure', 'ibrl')
+        """
+        if self.margin_probes != "auto":
+            return self.margin_probes
+        calibrated = self.proposal_margin == "calibrated" and self.margin_probe_every >= 1
+        return "pure" if calibrated and self.obs == "state" else "ibrl"
 
     def torch_thread_count(self) -> int | None:
         """The threads to give torch, or None to keep its default (``torch_threads`` 0 with pixels).
@@ -397,7 +410,7 @@ def config_from_json(data: dict[str, Any]) -> TrainConfig:
         values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation",
                   **values}
     # Written before these fields existed: the code then had the defaults of the time.
-    values = {"bc_proposals": False, "features": "standardized", "proposal_margin": 0.0,
+    values = {"bc_proposals": False, "features": "standardized", "proposal_margin": 0.0, "margin_probes": "ibrl",
               "policy_inputs": "observation", "demo_length": "cut", "critic_layer_norm": False,
               "demo_batch_fraction": 0.0, **values}
     return TrainConfig(**values)

@@ -130,6 +130,7 @@ def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
     return dumps(config, **run_metadata(), resolved_device=str(device),
                  resolved_precision=resolve_precision(config.precision, device),
                  resolved_critic_layer_norm=layer_norm, resolved_demo_batch_fraction=demo_fraction,
+                 resolved_margin_probes=config.margin_probe_mode(),
                  resolved_torch_threads=config.torch_thread_count() or torch.get_num_threads(), **extra)
 
 

@@ -113,6 +113,8 @@ def test_protocol_presets_and_explicit_options():
     for pixels in (["--obs", "pixels"], ["--set", "obs=pixels"]):  # auto is off for pixels, however obs is given
         config = json.loads(invoke("train", *pixels, "--dry-run").output)
         assert (config["resolved_critic_layer_norm"], config["resolved_demo_batch_fraction"]) == (False, 0.0)
+    assert (paper["margin_probes"], paper["resolved_margin_probes"], config["resolved_margin_probes"]) == (
+        "auto", "pure", "ibrl")
     assert paper["torch_threads"] == 0 and paper["resolved_torch_threads"] == 1  # auto: one thread for state runs
     assert config["resolved_torch_threads"] == torch.get_num_threads()  # pixels keep torch's default
     three = json.loads(invoke("train", "--obs", "pixels", "--set", "torch_threads=3", "--dry-run").output)
@@ -152,6 +154,9 @@ def test_configs_from_before_protocols_keep_their_setting():
     before = {key: value for key, value in TrainConfig().to_json().items()
               if key not in ("critic_layer_norm", "demo_batch_fraction")}
     assert get_suite("metaworld").critic_pieces(config_from_json(before)) == (False, 0.0)
+    # And one from before pure margin probes were the default (session 26): its probes keep IBRL's rule.
+    before = {key: value for key, value in TrainConfig().to_json().items() if key != "margin_probes"}
+    assert config_from_json(before).margin_probe_mode() == "ibrl"
 
 
 def test_meta_world_defaults_of_sessions_11_and_13_apply_to_state_runs_only():
@@ -182,8 +187,13 @@ def test_meta_world_defaults_of_sessions_11_and_13_apply_to_state_runs_only():
     assert replace(paper, margin_probes="pure").margin_probes == "pure"
     with pytest.raises(ValueError, match="margin_probes=pure measures the calibrated margin on its probe episodes"):
         replace(fixed, margin_probes="pure")
-    with pytest.raises(ValueError, match="unknown margin_probes 'mixed'; choose one of ibrl, pure"):
+    with pytest.raises(ValueError, match="unknown margin_probes 'mixed'; choose one of auto, ibrl, pure"):
         replace(paper, margin_probes="mixed")
+    # auto: pure probes where the calibrated margin runs on state observations, IBRL's rule everywhere else
+    assert (paper.margin_probes, paper.margin_probe_mode()) == ("auto", "pure")
+    assert replace(paper, margin_probes="ibrl").margin_probe_mode() == "ibrl"
+    for other in (fixed, native, replace(paper, obs="pixels"), replace(paper, margin_probe_every=0)):
+        assert other.margin_probe_mode() == "ibrl"
     assert native.proposal_margin == 0.0 and learner_inputs(native)(np.zeros(3)).shape == (3,)
 
 
