@@ -139,6 +139,13 @@ def pool_records(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     if len({(r["task"], r["method"]) for r in records}) != 1:
         raise ValueError("pool_records takes records of one task and label, got "
                          + ", ".join(sorted({f"{r['task']} {r['method']}" for r in records})))
+    seen: set[Any] = set()
+    for record in records:
+        ids = set(record.get("seed_ids") or ()) - {None}
+        if ids & seen:
+            raise ValueError(f"records of {first['task']} {first['method']} both hold seed(s) "
+                             f"{', '.join(map(str, sorted(ids & seen)))}: pool each seed from one results file only")
+        seen |= ids
     steps = list(first["success_at"])
     if any(list(r["success_at"]) != steps for r in records):
         raise ValueError(f"records of {first['task']} {first['method']} report success at different steps")

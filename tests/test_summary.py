@@ -93,6 +93,9 @@ def test_pooled_batches_of_seeds_equal_one_summary_of_all(tmp_path: Path) -> Non
     whole, = summarise(tmp_path / "all", {("door-open-v3", "rot"): curves})
     first, = summarise(tmp_path / "first", {("door-open-v3", "rot"): curves[:2]})
     last, = summarise(tmp_path / "last", {("door-open-v3", "rot"): curves[2:]})
+    with pytest.raises(ValueError, match="door-open-v3 rot both hold seed.s. 0: pool each seed from one results"):
+        pool_records([first, last])  # both batches numbered their seed 0: one seed would count twice
+    last = {**last, "seed_ids": [2]}
     pooled = pool_records([first, last])
     for key in ("seeds", "bc_success", "worst_drop_below_bc", "final_minus_bc", "steps_to_50", "last_step"):
         assert pooled[key] == whole[key]
@@ -147,4 +150,5 @@ def test_pooling_keeps_a_per_seed_list_that_only_a_later_record_has(tmp_path: Pa
     old, = summarise(tmp_path / "old", {("door-open-v3", "rot"): [[1.0, 1.0]]})
     del old["cpu_per_seed"]  # a results file from before CPUs were recorded
     new, = summarise(tmp_path / "new", {("door-open-v3", "rot"): [[0.9, 1.0]]}, {("door-open-v3", "rot"): [ZEN3]})
+    new["seed_ids"] = [1]
     assert pool_records([old, new])["cpu_per_seed"] == [None, "AMD EPYC (family 25 model 1; avx2)"]
