@@ -50,7 +50,10 @@ def main() -> None:
     if args.rot not in labels:  # the other criteria can still be judged
         print(f"note: no run labelled {args.rot!r} in the results given (their labels: {', '.join(labels)}); "
               "the ahead-of-ROT row is left unjudged", file=sys.stderr)
-    verdicts = judge_criteria(records, args.koi, args.rot, tasks=args.tasks, pool=args.pool)
+    try:
+        verdicts = judge_criteria(records, args.koi, args.rot, tasks=args.tasks, pool=args.pool)
+    except ValueError as error:  # records that cannot be pooled: say which, without a traceback
+        raise SystemExit(f"criteria.py: {error}") from None
     print(criteria_table(verdicts))
     met = {name: sum(bool(getattr(v, name)) for v in verdicts)
            for name in ("final_at_least_bc", "no_collapse", "reaches_target", "ahead_of_rot")}

@@ -2,6 +2,7 @@
 
 import ast
 import importlib.util
+import json
 import os
 import subprocess
 import sys
@@ -126,3 +127,15 @@ def test_quickstart_time_runs_each_revision_from_its_own_checkout(tmp_path, monk
     bad = subprocess.run([sys.executable, str(SCRIPTS / "quickstart_time.py"), "--revisions", "no-such-revision"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--revisions: 'no-such-revision' is not a commit" in bad.stderr
+
+
+def test_criteria_refuses_to_pool_one_seed_twice_with_a_message(tmp_path):
+    record = {"task": "door-open-v3", "method": "koi[x]", "seeds": 1, "seed_ids": [0],
+              "success_at": {"10000": {"mean": 1.0, "std": 0.0}}, "mean_success": {"mean": 1.0, "std": 0.0}}
+    for name in ("first", "again"):
+        (tmp_path / f"{name}.json").write_text(json.dumps({"results": [record]}))
+    done = subprocess.run([sys.executable, str(SCRIPTS / "criteria.py"), str(tmp_path / "first.json"),
+                           str(tmp_path / "again.json"), "--pool", "--koi", "koi[x]", "--rot", "rot[x]",
+                           "--tasks", "door-open-v3"], capture_output=True, text=True)
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert "door-open-v3 koi[x] both hold seed(s) 0: pool each seed from one results file only" in done.stderr

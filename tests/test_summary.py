@@ -93,7 +93,7 @@ def test_pooled_batches_of_seeds_equal_one_summary_of_all(tmp_path: Path) -> Non
     whole, = summarise(tmp_path / "all", {("door-open-v3", "rot"): curves})
     first, = summarise(tmp_path / "first", {("door-open-v3", "rot"): curves[:2]})
     last, = summarise(tmp_path / "last", {("door-open-v3", "rot"): curves[2:]})
-    with pytest.raises(ValueError, match="door-open-v3 rot both hold seed.s. 0: pool each seed from one results"):
+    with pytest.raises(ValueError, match=r"door-open-v3 rot both hold seed\(s\) 0: pool each seed from one results"):
         pool_records([first, last])  # both batches numbered their seed 0: one seed would count twice
     last = {**last, "seed_ids": [2]}
     pooled = pool_records([first, last])
