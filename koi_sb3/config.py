@@ -246,8 +246,8 @@ class TrainConfig:
     """none | bc-gap: the calibrated margin at least the critic's mean overrating of BC's own executed steps
     (its measured error on the actions it has seen the outcome of; not in IBRL or the public code)."""
     margin_probe_every: int = 4
-    """With the calibrated margin, every k-th training episode is a probe, by default acting with IBRL's rule (no
-    margin), so the actor's choices keep being measured (0: never; margin_probes says what the probes play)."""
+    """With the calibrated margin, every k-th training episode is a probe, played as margin_probes says, so the
+    actor's choices keep being measured while the margin would shut them out (0: never)."""
     margin_probes: MarginProbes | Literal["auto"] = "auto"
     """ibrl | pure | auto: the margin's probe episodes act with IBRL's rule and the margin is measured on every
     episode (ibrl), or each probe is played by one proposal alone, the actor's and BC's in turn, and the margin is
