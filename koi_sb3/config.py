@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import types
 import typing
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
@@ -50,8 +51,15 @@ from koi_sb3.choices import (
     check_choice,
 )
 
-__all__ = ["METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TrainConfig", "checked_field_value",
-           "config_for_protocol", "config_from_json"]
+__all__ = [
+    "METHODS",
+    "PROTOCOLS",
+    "SEMANTIC_SOURCES",
+    "TrainConfig",
+    "checked_field_value",
+    "config_for_protocol",
+    "config_from_json",
+]
 
 # Method -> (semantic source, motion source). "task" means the configured semantic source.
 METHODS: dict[str, tuple[str | None, MotionSource]] = {
@@ -76,19 +84,60 @@ METHODS: dict[str, tuple[str | None, MotionSource]] = {
 # cap, no action repeat or frame stack, 128x128 images, 5 demos, exploration std 0.05, +5 reward per step of a
 # successful episode).
 PROTOCOLS: dict[str, dict[str, Any]] = {
-    "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
-              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter"},
-    "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "learning_starts": 1000,
-                        "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1, "bc_weight_mode": "linear",
-                        "policy_inputs": "observation", "demo_length": "cut", "proposal_margin": 0.0,
-                        "critic_layer_norm": False, "demo_batch_fraction": 0.0},
-    "native": {"task_variation": None, "action_repeat": 1, "max_episode_steps": None, "learning_starts": 1000,
-               "bc_steps": 10_000, "eval_every": 5000, "eval_episodes": 10, "bc_weight_mode": "qfilter",
-               "features": "standardized", "proposal_margin": 0.0},
-    "libero": {"task_variation": None, "action_repeat": 1, "max_episode_steps": 200, "learning_starts": 6000,
-               "bc_steps": 50_000, "eval_every": 10_000, "eval_episodes": 50, "bc_weight_mode": "qfilter",
-               "features": "standardized", "num_demos": 5, "exploration_std": 0.05, "success_bonus": 5.0,
-               "frame_stack": 1, "image_size": 128, "proposal_margin": 0.0},
+    "paper": {
+        "task_variation": None,
+        "action_repeat": 2,
+        "max_episode_steps": 150,
+        "learning_starts": 6000,
+        "bc_steps": 50_000,
+        "eval_every": 5000,
+        "eval_episodes": 50,
+        "bc_weight_mode": "qfilter",
+    },
+    "fixed-variation": {
+        "task_variation": 0,
+        "action_repeat": 1,
+        "max_episode_steps": 150,
+        "learning_starts": 1000,
+        "bc_steps": 2000,
+        "eval_every": 2000,
+        "eval_episodes": 1,
+        "bc_weight_mode": "linear",
+        "policy_inputs": "observation",
+        "demo_length": "cut",
+        "proposal_margin": 0.0,
+        "critic_layer_norm": False,
+        "demo_batch_fraction": 0.0,
+    },
+    "native": {
+        "task_variation": None,
+        "action_repeat": 1,
+        "max_episode_steps": None,
+        "learning_starts": 1000,
+        "bc_steps": 10_000,
+        "eval_every": 5000,
+        "eval_episodes": 10,
+        "bc_weight_mode": "qfilter",
+        "features": "standardized",
+        "proposal_margin": 0.0,
+    },
+    "libero": {
+        "task_variation": None,
+        "action_repeat": 1,
+        "max_episode_steps": 200,
+        "learning_starts": 6000,
+        "bc_steps": 50_000,
+        "eval_every": 10_000,
+        "eval_episodes": 50,
+        "bc_weight_mode": "qfilter",
+        "features": "standardized",
+        "num_demos": 5,
+        "exploration_std": 0.05,
+        "success_bonus": 5.0,
+        "frame_stack": 1,
+        "image_size": 128,
+        "proposal_margin": 0.0,
+    },
 }
 
 
@@ -309,19 +358,25 @@ class TrainConfig:
         check_choice("conservative_form", self.conservative_form, CONSERVATIVE_FORMS)
         check_choice("margin_floor", self.margin_floor, MARGIN_FLOORS)
         if self.margin_floor != "none" and self.proposal_margin != "calibrated":
-            raise ValueError(f"margin_floor={self.margin_floor} floors the calibrated margin: it needs "
-                             f"proposal_margin=calibrated, got {self.proposal_margin!r}")
+            raise ValueError(
+                f"margin_floor={self.margin_floor} floors the calibrated margin: it needs "
+                f"proposal_margin=calibrated, got {self.proposal_margin!r}"
+            )
         check_choice("margin_probes", self.margin_probes, ("auto", *MARGIN_PROBES))
         if self.margin_probes == "pure" and not (self.proposal_margin == "calibrated" and self.margin_probe_every):
-            raise ValueError("margin_probes=pure measures the calibrated margin on its probe episodes: it needs "
-                             f"proposal_margin=calibrated and margin_probe_every >= 1, got {self.proposal_margin!r} "
-                             f"and {self.margin_probe_every}")
+            raise ValueError(
+                "margin_probes=pure measures the calibrated margin on its probe episodes: it needs "
+                f"proposal_margin=calibrated and margin_probe_every >= 1, got {self.proposal_margin!r} "
+                f"and {self.margin_probe_every}"
+            )
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
         check_choice("demo_length", self.demo_length, DEMO_LENGTHS)
         if self.policy_inputs == "relative" and self.obs != "state":
-            raise ValueError(f"policy_inputs={self.policy_inputs} maps state observations; obs={self.obs} has "
-                             "pixels: use policy_inputs=observation")
+            raise ValueError(
+                f"policy_inputs={self.policy_inputs} maps state observations; obs={self.obs} has "
+                "pixels: use policy_inputs=observation"
+            )
         check_choice("pixel_reward_features", self.pixel_reward_features, PIXEL_REWARD_FEATURES)
         if self.augmentation_pad < 0:
             raise ValueError(f"`augmentation_pad` must be >= 0, got {self.augmentation_pad}")
@@ -340,13 +395,30 @@ class TrainConfig:
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ValueError(f"`max_episode_steps` must be >= 1 or null, got {self.max_episode_steps}")
         if self.semantic == "vlm" and not self.vlm_model and self.method in ("koi", "koi-no-mcm"):
-            raise ValueError("semantic=vlm needs a model: set `vlm_model` and, for a local server, `vlm_base_url`; "
-                             "the API key comes from OPENAI_API_KEY")
+            raise ValueError(
+                "semantic=vlm needs a model: set `vlm_model` and, for a local server, `vlm_base_url`; "
+                "the API key comes from OPENAI_API_KEY"
+            )
         if self.semantic == "manual" and not self.semantic_indices and self.method in ("koi", "koi-no-mcm"):
             raise ValueError("semantic=manual needs `semantic_indices` (0-based, one per subgoal)")
-        for name in ("steps", "bc_steps", "eval_every", "eval_episodes", "checkpoint_every", "num_demos",
-                     "batch_size", "buffer_size", "train_freq", "n_steps", "action_repeat",
-                     "gradient_steps", "frame_stack", "image_size", "reward_refresh_steps", "torch_threads"):
+        for name in (
+            "steps",
+            "bc_steps",
+            "eval_every",
+            "eval_episodes",
+            "checkpoint_every",
+            "num_demos",
+            "batch_size",
+            "buffer_size",
+            "train_freq",
+            "n_steps",
+            "action_repeat",
+            "gradient_steps",
+            "frame_stack",
+            "image_size",
+            "reward_refresh_steps",
+            "torch_threads",
+        ):
             minimum = 0 if name in ("steps", "bc_steps", "torch_threads") else 1
             if getattr(self, name) < minimum:
                 raise ValueError(f"`{name}` must be >= {minimum}, got {getattr(self, name)}")
@@ -403,16 +475,24 @@ def config_for_protocol(protocol: str, **values: Any) -> TrainConfig:
 def config_from_json(data: dict[str, Any]) -> TrainConfig:
     """Rebuild a config from config.json (extra keys such as versions are ignored)."""
     known = {f.name for f in fields(TrainConfig)}
-    values: dict[str, Any] = {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()
-              if key in known}
+    values: dict[str, Any] = {
+        key: tuple(value) if isinstance(value, list) else value for key, value in data.items() if key in known
+    }
     if "protocol" not in data:
         # Written before protocols existed: that code had the fixed variation and no target smoothing.
-        values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation",
-                  **values}
+        values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation", **values}
     # Written before these fields existed: the code then had the defaults of the time.
-    values = {"bc_proposals": False, "features": "standardized", "proposal_margin": 0.0, "margin_probes": "ibrl",
-              "policy_inputs": "observation", "demo_length": "cut", "critic_layer_norm": False,
-              "demo_batch_fraction": 0.0, **values}
+    values = {
+        "bc_proposals": False,
+        "features": "standardized",
+        "proposal_margin": 0.0,
+        "margin_probes": "ibrl",
+        "policy_inputs": "observation",
+        "demo_length": "cut",
+        "critic_layer_norm": False,
+        "demo_batch_fraction": 0.0,
+        **values,
+    }
     return TrainConfig(**values)
 
 
@@ -465,17 +545,25 @@ def _matches(value: Any, expected: Any) -> bool:
 def _describe(expected: Any) -> str:
     origin, arguments = typing.get_origin(expected), typing.get_args(expected)
     if origin in (types.UnionType, typing.Union):
-        return " or ".join(_describe(argument) for argument in arguments)
+        # A union of Literals (a named choice plus "auto") reads as one list of choices.
+        choices = [c for a in arguments if typing.get_origin(a) is typing.Literal for c in typing.get_args(a)]
+        others = [_describe(a) for a in arguments if typing.get_origin(a) is not typing.Literal]
+        listed = [] if not choices else [str(choices[0])] if len(choices) == 1 else [_one_of(choices)]
+        return " or ".join(listed + others)
     if expected is type(None):
         return "null"
     if origin is typing.Literal:
-        return "one of " + ", ".join(str(argument) for argument in arguments)
+        return _one_of(arguments)
     if origin is dict:
         return 'a JSON object such as {"g": 9.81}'
     if origin is tuple:
         example = "[1024,1024]" if arguments[0] is int else '["near_object","success"]'
         return f"a JSON list of {'integers' if arguments[0] is int else 'strings'} such as {example}"
     return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(expected, str(expected))
+
+
+def _one_of(choices: Sequence[Any]) -> str:
+    return "one of " + ", ".join(str(choice) for choice in choices)
 
 
 def dumps(config: TrainConfig, **extra: Any) -> str:

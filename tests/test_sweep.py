@@ -68,6 +68,8 @@ def test_a_sweep_over_a_gymnasium_env(tmp_path):
     ("[grid]\nseed = 3\n", "[grid] seed takes a non-empty list of values; got 3"),
     ("[grid]\nseed = [0]\n[fixed]\nseed = 1\n", "`seed` is in both [grid] and [fixed]"),
     ("[fixed]\nsteps = 'many'\n", "[fixed] `steps` takes an integer; got 'many'"),
+    ("[fixed]\nmargin_probes = 'mixed'\n", "`margin_probes` takes one of ibrl, pure, auto; got 'mixed'"),
+    ("[fixed]\nproposal_margin = 'big'\n", "`proposal_margin` takes calibrated or a number; got 'big'"),
     ("protocol = 'easy'\n", "unknown protocol 'easy'"),
     ("[grid]\ntask = ['drawer-opne-v3']\n", "unknown Meta-World task 'drawer-opne-v3'"),
     ("[grid]\nseed = [0, 0]\n", "resolve to the same config"),
