@@ -139,3 +139,31 @@ def test_criteria_refuses_to_pool_one_seed_twice_with_a_message(tmp_path):
                            "--tasks", "door-open-v3"], capture_output=True, text=True)
     assert done.returncode == 1 and "Traceback" not in done.stderr
     assert "door-open-v3 koi[x] both hold seed(s) 0: pool each seed from one results file only" in done.stderr
+
+
+def test_marginal_mass_counts_the_states_through_the_first_success(tmp_path, monkeypatch):
+    import numpy as np
+
+    from koi_sb3.demos import Demonstration, save_demos
+    from koi_sb3.keystates import InfoFlagSemantic, compute_key_states, save_key_states
+
+    rng = np.random.default_rng(0)
+    success = np.arange(40) >= 4  # infos[t] comes with state t + 1: the first successful state is 5
+    demo = Demonstration(rng.normal(size=(41, 3)), rng.normal(size=(40, 2)), infos={"success": success})
+    run = tmp_path / "run"
+    run.mkdir()
+    save_demos(run / "demos.npz", [demo])
+    keys = compute_key_states(demo, InfoFlagSemantic(("success",)), "state")
+    save_key_states(run / "keystates.json", [keys])
+    monkeypatch.syspath_prepend(str(SCRIPTS))  # it imports benchmarks/cost.py, as when run as a script
+    record = load_script("marginal_mass").marginal_mass(run, 2, "success")
+    assert record["first_success"] == 5 and list(record["semantic"]) == [5] and record["through_state"] == 7
+    assert record["koi_mass"] == pytest.approx(float(keys.weights[:8].sum()))
+    assert record["uniform_mass"] == pytest.approx(8 / 41) and record["koi_mass"] > record["uniform_mass"]
+    with pytest.raises(SystemExit, match="no info flag 'is_success'"):
+        load_script("marginal_mass").marginal_mass(run, 2, "is_success")
+    with pytest.raises(SystemExit, match="not a KOI run directory"):
+        load_script("marginal_mass").marginal_mass(tmp_path, 2, "success")
+    bad = subprocess.run([sys.executable, str(SCRIPTS / "marginal_mass.py"), str(run), "--after", "-1"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--after takes a count of states >= 0; got -1" in bad.stderr
