@@ -51,15 +51,8 @@ from koi_sb3.choices import (
     check_choice,
 )
 
-__all__ = [
-    "METHODS",
-    "PROTOCOLS",
-    "SEMANTIC_SOURCES",
-    "TrainConfig",
-    "checked_field_value",
-    "config_for_protocol",
-    "config_from_json",
-]
+__all__ = ["METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TrainConfig", "checked_field_value",
+           "config_for_protocol", "config_from_json"]
 
 # Method -> (semantic source, motion source). "task" means the configured semantic source.
 METHODS: dict[str, tuple[str | None, MotionSource]] = {
@@ -84,60 +77,19 @@ METHODS: dict[str, tuple[str | None, MotionSource]] = {
 # cap, no action repeat or frame stack, 128x128 images, 5 demos, exploration std 0.05, +5 reward per step of a
 # successful episode).
 PROTOCOLS: dict[str, dict[str, Any]] = {
-    "paper": {
-        "task_variation": None,
-        "action_repeat": 2,
-        "max_episode_steps": 150,
-        "learning_starts": 6000,
-        "bc_steps": 50_000,
-        "eval_every": 5000,
-        "eval_episodes": 50,
-        "bc_weight_mode": "qfilter",
-    },
-    "fixed-variation": {
-        "task_variation": 0,
-        "action_repeat": 1,
-        "max_episode_steps": 150,
-        "learning_starts": 1000,
-        "bc_steps": 2000,
-        "eval_every": 2000,
-        "eval_episodes": 1,
-        "bc_weight_mode": "linear",
-        "policy_inputs": "observation",
-        "demo_length": "cut",
-        "proposal_margin": 0.0,
-        "critic_layer_norm": False,
-        "demo_batch_fraction": 0.0,
-    },
-    "native": {
-        "task_variation": None,
-        "action_repeat": 1,
-        "max_episode_steps": None,
-        "learning_starts": 1000,
-        "bc_steps": 10_000,
-        "eval_every": 5000,
-        "eval_episodes": 10,
-        "bc_weight_mode": "qfilter",
-        "features": "standardized",
-        "proposal_margin": 0.0,
-    },
-    "libero": {
-        "task_variation": None,
-        "action_repeat": 1,
-        "max_episode_steps": 200,
-        "learning_starts": 6000,
-        "bc_steps": 50_000,
-        "eval_every": 10_000,
-        "eval_episodes": 50,
-        "bc_weight_mode": "qfilter",
-        "features": "standardized",
-        "num_demos": 5,
-        "exploration_std": 0.05,
-        "success_bonus": 5.0,
-        "frame_stack": 1,
-        "image_size": 128,
-        "proposal_margin": 0.0,
-    },
+    "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
+              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter"},
+    "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "learning_starts": 1000,
+                        "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1, "bc_weight_mode": "linear",
+                        "policy_inputs": "observation", "demo_length": "cut", "proposal_margin": 0.0,
+                        "critic_layer_norm": False, "demo_batch_fraction": 0.0},
+    "native": {"task_variation": None, "action_repeat": 1, "max_episode_steps": None, "learning_starts": 1000,
+               "bc_steps": 10_000, "eval_every": 5000, "eval_episodes": 10, "bc_weight_mode": "qfilter",
+               "features": "standardized", "proposal_margin": 0.0},
+    "libero": {"task_variation": None, "action_repeat": 1, "max_episode_steps": 200, "learning_starts": 6000,
+               "bc_steps": 50_000, "eval_every": 10_000, "eval_episodes": 50, "bc_weight_mode": "qfilter",
+               "features": "standardized", "num_demos": 5, "exploration_std": 0.05, "success_bonus": 5.0,
+               "frame_stack": 1, "image_size": 128, "proposal_margin": 0.0},
 }
 
 
@@ -358,25 +310,19 @@ class TrainConfig:
         check_choice("conservative_form", self.conservative_form, CONSERVATIVE_FORMS)
         check_choice("margin_floor", self.margin_floor, MARGIN_FLOORS)
         if self.margin_floor != "none" and self.proposal_margin != "calibrated":
-            raise ValueError(
-                f"margin_floor={self.margin_floor} floors the calibrated margin: it needs "
-                f"proposal_margin=calibrated, got {self.proposal_margin!r}"
-            )
+            raise ValueError(f"margin_floor={self.margin_floor} floors the calibrated margin: it needs "
+                             f"proposal_margin=calibrated, got {self.proposal_margin!r}")
         check_choice("margin_probes", self.margin_probes, ("auto", *MARGIN_PROBES))
         if self.margin_probes == "pure" and not (self.proposal_margin == "calibrated" and self.margin_probe_every):
-            raise ValueError(
-                "margin_probes=pure measures the calibrated margin on its probe episodes: it needs "
-                f"proposal_margin=calibrated and margin_probe_every >= 1, got {self.proposal_margin!r} "
-                f"and {self.margin_probe_every}"
-            )
+            raise ValueError("margin_probes=pure measures the calibrated margin on its probe episodes: it needs "
+                             f"proposal_margin=calibrated and margin_probe_every >= 1, got {self.proposal_margin!r} "
+                             f"and {self.margin_probe_every}")
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
         check_choice("demo_length", self.demo_length, DEMO_LENGTHS)
         if self.policy_inputs == "relative" and self.obs != "state":
-            raise ValueError(
-                f"policy_inputs={self.policy_inputs} maps state observations; obs={self.obs} has "
-                "pixels: use policy_inputs=observation"
-            )
+            raise ValueError(f"policy_inputs={self.policy_inputs} maps state observations; obs={self.obs} has "
+                             "pixels: use policy_inputs=observation")
         check_choice("pixel_reward_features", self.pixel_reward_features, PIXEL_REWARD_FEATURES)
         if self.augmentation_pad < 0:
             raise ValueError(f"`augmentation_pad` must be >= 0, got {self.augmentation_pad}")
@@ -395,30 +341,13 @@ class TrainConfig:
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ValueError(f"`max_episode_steps` must be >= 1 or null, got {self.max_episode_steps}")
         if self.semantic == "vlm" and not self.vlm_model and self.method in ("koi", "koi-no-mcm"):
-            raise ValueError(
-                "semantic=vlm needs a model: set `vlm_model` and, for a local server, `vlm_base_url`; "
-                "the API key comes from OPENAI_API_KEY"
-            )
+            raise ValueError("semantic=vlm needs a model: set `vlm_model` and, for a local server, `vlm_base_url`; "
+                             "the API key comes from OPENAI_API_KEY")
         if self.semantic == "manual" and not self.semantic_indices and self.method in ("koi", "koi-no-mcm"):
             raise ValueError("semantic=manual needs `semantic_indices` (0-based, one per subgoal)")
-        for name in (
-            "steps",
-            "bc_steps",
-            "eval_every",
-            "eval_episodes",
-            "checkpoint_every",
-            "num_demos",
-            "batch_size",
-            "buffer_size",
-            "train_freq",
-            "n_steps",
-            "action_repeat",
-            "gradient_steps",
-            "frame_stack",
-            "image_size",
-            "reward_refresh_steps",
-            "torch_threads",
-        ):
+        for name in ("steps", "bc_steps", "eval_every", "eval_episodes", "checkpoint_every", "num_demos",
+                     "batch_size", "buffer_size", "train_freq", "n_steps", "action_repeat",
+                     "gradient_steps", "frame_stack", "image_size", "reward_refresh_steps", "torch_threads"):
             minimum = 0 if name in ("steps", "bc_steps", "torch_threads") else 1
             if getattr(self, name) < minimum:
                 raise ValueError(f"`{name}` must be >= {minimum}, got {getattr(self, name)}")
@@ -475,24 +404,16 @@ def config_for_protocol(protocol: str, **values: Any) -> TrainConfig:
 def config_from_json(data: dict[str, Any]) -> TrainConfig:
     """Rebuild a config from config.json (extra keys such as versions are ignored)."""
     known = {f.name for f in fields(TrainConfig)}
-    values: dict[str, Any] = {
-        key: tuple(value) if isinstance(value, list) else value for key, value in data.items() if key in known
-    }
+    values: dict[str, Any] = {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()
+              if key in known}
     if "protocol" not in data:
         # Written before protocols existed: that code had the fixed variation and no target smoothing.
-        values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation", **values}
+        values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation",
+                  **values}
     # Written before these fields existed: the code then had the defaults of the time.
-    values = {
-        "bc_proposals": False,
-        "features": "standardized",
-        "proposal_margin": 0.0,
-        "margin_probes": "ibrl",
-        "policy_inputs": "observation",
-        "demo_length": "cut",
-        "critic_layer_norm": False,
-        "demo_batch_fraction": 0.0,
-        **values,
-    }
+    values = {"bc_proposals": False, "features": "standardized", "proposal_margin": 0.0, "margin_probes": "ibrl",
+              "policy_inputs": "observation", "demo_length": "cut", "critic_layer_norm": False,
+              "demo_batch_fraction": 0.0, **values}
     return TrainConfig(**values)
 
 
