@@ -469,8 +469,7 @@ def _describe(expected: Any) -> str:
         # A union of Literals (a named choice plus "auto") reads as one list of choices.
         choices = [c for a in arguments if typing.get_origin(a) is typing.Literal for c in typing.get_args(a)]
         others = [_describe(a) for a in arguments if typing.get_origin(a) is not typing.Literal]
-        listed = [] if not choices else [str(choices[0])] if len(choices) == 1 else [_one_of(choices)]
-        return " or ".join(listed + others)
+        return " or ".join(([_one_of(choices)] if choices else []) + others)
     if expected is type(None):
         return "null"
     if origin is typing.Literal:
@@ -484,7 +483,7 @@ def _describe(expected: Any) -> str:
 
 
 def _one_of(choices: Sequence[Any]) -> str:
-    return "one of " + ", ".join(str(choice) for choice in choices)
+    return str(choices[0]) if len(choices) == 1 else "one of " + ", ".join(str(choice) for choice in choices)
 
 
 def dumps(config: TrainConfig, **extra: Any) -> str:
