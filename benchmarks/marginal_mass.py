@@ -5,7 +5,7 @@ A full-length demo (``demo_length=full``) succeeds early and holds the goal for 
 marginal moves mass from the goal the demo holds to the approach. For each run directory this reads
 the run's demo and key states and prints the demo's first success (the state index), the key
 states, and the share of the marginal on states up to ``--after`` states past the first success,
-beside the share ROT's uniform marginal puts there (``states / N + 1``).
+beside the share ROT's uniform marginal puts there (the count of those states over the demo's N + 1).
 
     python benchmarks/marginal_mass.py RUN_DIR [RUN_DIR ...] [--after 10] [--name marginal_mass]
 
@@ -26,7 +26,7 @@ import numpy as np
 from cost import machine  # benchmarks/ is the script's folder
 
 from koi_sb3.demos import load_demos
-from koi_sb3.keystates import load_key_states
+from koi_sb3.keystates import InfoFlagSemantic, load_key_states
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -44,11 +44,12 @@ def marginal_mass(run_dir: Path, after: int, flag: str) -> dict[str, Any]:
     keys = load_key_states(keys_path, [demo])[0]
     if flag not in demo.infos:
         raise SystemExit(f"{demos_path} has no info flag {flag!r}; it has {', '.join(sorted(demo.infos)) or 'none'}")
-    successes = np.flatnonzero(demo.infos[flag])
+    try:  # the first state at which the flag is true, as the info semantic source finds it
+        first = InfoFlagSemantic((flag,))(demo)[0]
+    except ValueError as error:
+        raise SystemExit(f"{demos_path}: {error}") from None
     weights = np.asarray(keys.weights, dtype=float)
-    # infos[t] came with observations[t + 1], so the first successful state is index t + 1.
-    first = int(successes[0]) + 1 if len(successes) else None
-    end = len(weights) if first is None else min(len(weights), first + after + 1)
+    end = min(len(weights), first + after + 1)
     return {"run": str(run_dir), "states": len(weights), "first_success": first,
             "semantic": [int(k) for k in keys.semantic], "motion": [int(k) for k in keys.motion],
             "through_state": end - 1, "koi_mass": float(weights[:end].sum()), "uniform_mass": end / len(weights)}
@@ -71,9 +72,8 @@ def main() -> None:
     header = ("run", "states", "success", "semantic", "motion", "KOI mass", "uniform")
     print(f"{header[0]:60s} " + " ".join(f"{h:>{w}s}" for h, w in zip(header[1:], (6, 7, 14, 14, 8, 7), strict=True)))
     for r in records:
-        first = "never" if r["first_success"] is None else str(r["first_success"])
-        print(f"{r['run'][-60:]:60s} {r['states']:6d} {first:>7s} {r['semantic']!s:>14s} {r['motion']!s:>14s} "
-              f"{r['koi_mass']:8.2f} {r['uniform_mass']:7.2f}")
+        print(f"{r['run'][-60:]:60s} {r['states']:6d} {r['first_success']:7d} {r['semantic']!s:>14s} "
+              f"{r['motion']!s:>14s} {r['koi_mass']:8.2f} {r['uniform_mass']:7.2f}")
     print(f"mass on states up to {args.after} past the first success; wrote {out}")
 
 
