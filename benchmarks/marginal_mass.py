@@ -6,8 +6,10 @@ marginal moves mass from the goal the demo holds to the approach. For each run d
 the run's demo and key states and prints the demo's first success (the state index), the key
 states, and the share of the marginal on states up to ``--after`` states past the first success,
 beside the share ROT's uniform marginal puts there (the count of those states over the demo's N + 1).
+With ``--marginal PRESET`` the run's key states are weighed with that preset instead of the run's own
+marginal (``held-goal``: the goal's amplitude spread over the held goal).
 
-    python benchmarks/marginal_mass.py RUN_DIR [RUN_DIR ...] [--after 10] [--name marginal_mass]
+    python benchmarks/marginal_mass.py RUN_DIR [RUN_DIR ...] [--after 10] [--marginal held-goal] [--name marginal_mass]
 
 Reads files only (under a second). Results: docs/results/NAME.json with the machine; a table printed last.
 """
@@ -25,14 +27,17 @@ from typing import Any
 import numpy as np
 from cost import machine  # benchmarks/ is the script's folder
 
+from koi_sb3.choices import MARGINAL_PRESETS
 from koi_sb3.demos import load_demos
-from koi_sb3.keystates import InfoFlagSemantic, load_key_states
+from koi_sb3.keystates import InfoFlagSemantic, koi_weights, load_key_states
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def marginal_mass(run_dir: Path, after: int, flag: str) -> dict[str, Any]:
+def marginal_mass(run_dir: Path, after: int, flag: str, preset: str | None = None) -> dict[str, Any]:
     """The first success and the KOI/uniform mass up to ``after`` states past it, for demo 0 of a run.
+
+    ``preset`` weighs the run's key states with that marginal preset; None reads the run's own weights.
 
     Example: a door-unlock run gives ``{"first_success": 21, "koi_mass": 0.50, "uniform_mass": 0.21, ...}``.
     """
@@ -48,9 +53,10 @@ def marginal_mass(run_dir: Path, after: int, flag: str) -> dict[str, Any]:
         first = InfoFlagSemantic((flag,))(demo)[0]
     except ValueError as error:
         raise SystemExit(f"{demos_path}: {error}") from None
-    weights = np.asarray(keys.weights, dtype=float)
+    weights = np.asarray(keys.weights if preset is None else koi_weights(len(keys.weights), keys.semantic,
+                                                                          keys.motion, preset), dtype=float)
     end = min(len(weights), first + after + 1)
-    return {"run": str(run_dir), "states": len(weights), "first_success": first,
+    return {"run": str(run_dir), "marginal": preset or "the run's", "states": len(weights), "first_success": first,
             "semantic": [int(k) for k in keys.semantic], "motion": [int(k) for k in keys.motion],
             "through_state": end - 1, "koi_mass": float(weights[:end].sum()), "uniform_mass": end / len(weights)}
 
@@ -60,11 +66,13 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", type=Path, help="run directories with demos.npz and keystates.json")
     parser.add_argument("--after", type=int, default=10, help="states past the first success to count (default 10)")
     parser.add_argument("--flag", default="success", help="the demo's info flag for success (default success)")
+    parser.add_argument("--marginal", choices=MARGINAL_PRESETS,
+                        help="weigh the run's key states with this preset (default: the run's own marginal)")
     parser.add_argument("--name", default="marginal_mass", help="results file name in docs/results/")
     args = parser.parse_args()
     if args.after < 0:
         parser.error(f"--after takes a count of states >= 0; got {args.after}")
-    records = [marginal_mass(run, args.after, args.flag) for run in args.runs]
+    records = [marginal_mass(run, args.after, args.flag, args.marginal) for run in args.runs]
     out = REPO / "docs" / "results" / f"{args.name}.json"
     command = "python benchmarks/marginal_mass.py " + shlex.join(sys.argv[1:])
     out.write_text(json.dumps({"command": command, "machine": machine(), "date": time.strftime("%Y-%m-%d"),

@@ -4,13 +4,14 @@ If it does not, no learner can climb past BC on it, however well the critic fits
 finished `koi-sb3 train` run directory this rolls out a policy of the run (the frozen BC
 policy, or the final one) with Gaussian action noise in the run's training variations,
 scores every episode with the run's own reward (its demos, features, marginals and
-scale) and with ROT's uniform marginal, and reports per reward:
+scale), with ROT's uniform marginal and with the run's key states under each marginal
+preset given with --marginal, and reports per reward:
 
 * mean episode OT return of successful and of failed episodes,
 * AUC: the chance that a random successful episode scores above a random failed one
   (0.5 = the reward cannot tell them apart, 1.0 = it always ranks success first).
 
-    python benchmarks/reward_separation.py RUN_DIR [RUN_DIR ...] --episodes 60 --noise 0.2
+    python benchmarks/reward_separation.py RUN_DIR [RUN_DIR ...] --episodes 60 --noise 0.2 [--marginal held-goal]
 
 Results: docs/results/NAME.json with the machine; a table printed last.
 """
@@ -35,6 +36,7 @@ import torch as th  # noqa: E402
 from cost import machine  # noqa: E402 (benchmarks/ is the script's folder)
 
 from koi_sb3.algorithm import KOIDDPG  # noqa: E402
+from koi_sb3.choices import MARGINAL_PRESETS, MarginalPreset  # noqa: E402
 from koi_sb3.demos import load_demos  # noqa: E402
 from koi_sb3.keystates import load_key_states  # noqa: E402
 from koi_sb3.pipeline import build_reward_env, key_states_for, learner_inputs, make_task_env  # noqa: E402
@@ -76,7 +78,8 @@ def rollouts(model: KOIDDPG, config: Any, episodes: int, noise: float, policy: s
     return out
 
 
-def separation(run_dir: Path, episodes: int, noise: float, policy: str) -> dict[str, Any]:
+def separation(run_dir: Path, episodes: int, noise: float, policy: str,
+               marginals: tuple[MarginalPreset, ...] = ()) -> dict[str, Any]:
     config = load_run_config(run_dir)
     demos = load_demos(Path(config.demos) if config.demos else run_dir / "demos.npz")
     scale = json.loads((run_dir / "checkpoints" / "state.json").read_text())["reward_scale"]
@@ -87,6 +90,8 @@ def separation(run_dir: Path, episodes: int, noise: float, policy: str) -> dict[
                               "episodes": episodes, "success_rate": float(success.mean())}
     rewards = {"run's reward": load_key_states(run_dir / "keystates.json", demos),
                "rot (uniform)": key_states_for(replace(config, method="rot"), demos)}
+    rewards.update({f"marginal={preset}": key_states_for(replace(config, marginal=preset), demos)
+                    for preset in marginals})
     env_returns = np.array([r for _, _, r in episodes_])
     record["env return"] = {"mean_success": _mean(env_returns[success]), "mean_failure": _mean(env_returns[~success]),
                             "auc": auc(env_returns[success], env_returns[~success])}
@@ -109,23 +114,25 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=60)
     parser.add_argument("--noise", type=float, default=0.2, help="std of the Gaussian action noise")
     parser.add_argument("--policy", choices=["bc", "final"], default="bc")
+    parser.add_argument("--marginal", action="append", default=[], choices=MARGINAL_PRESETS,
+                        help="also score with the run's key states under this marginal preset (repeatable)")
     parser.add_argument("--name", default="reward_separation", help="results file name in docs/results/")
     args = parser.parse_args()
     th.set_num_threads(1)
     start = time.perf_counter()
-    records = [separation(run, args.episodes, args.noise, args.policy) for run in args.runs]
+    records = [separation(run, args.episodes, args.noise, args.policy, tuple(args.marginal)) for run in args.runs]
     elapsed = time.perf_counter() - start
     command = "python benchmarks/reward_separation.py " + shlex.join(sys.argv[1:])
     out = REPO / "docs" / "results" / f"{args.name}.json"
     out.write_text(json.dumps({"command": command, "machine": machine(), "date": time.strftime("%Y-%m-%d"),
                                "seconds": round(elapsed), "records": records}, indent=1) + "\n")
-    print(f"{'run':60s} {'success':>7s}  {'reward':14s} {'mean succ':>9s} {'mean fail':>9s} {'AUC':>5s}")
+    print(f"{'run':60s} {'success':>7s}  {'reward':22s} {'mean succ':>9s} {'mean fail':>9s} {'AUC':>5s}")
     for record in records:
-        for name in ("env return", "run's reward", "rot (uniform)"):
+        for name in ("env return", "run's reward", "rot (uniform)", *(f"marginal={m}" for m in args.marginal)):
             r = record[name]
             cells = [f"{v:9.2f}" if v is not None else "        -" for v in (r["mean_success"], r["mean_failure"])]
             auc_cell = f"{r['auc']:5.2f}" if r["auc"] is not None else "    -"
-            print(f"{record['run'][-60:]:60s} {record['success_rate']:7.2f}  {name:14s} {' '.join(cells)} {auc_cell}")
+            print(f"{record['run'][-60:]:60s} {record['success_rate']:7.2f}  {name:22s} {' '.join(cells)} {auc_cell}")
     print(f"wrote {out} ({elapsed:.0f} s)")
 
 

@@ -174,7 +174,8 @@ class TrainConfig:
     motion: MotionSource | None = None
     """Override of the method's motion source: flow | uniform | state | none."""
     marginal: MarginalPreset = "public-code"
-    """Marginal preset: public-code (variances, uniform floor) or paper (std devs, no floor)."""
+    """Marginal preset: public-code (variances, uniform floor), paper (std devs, no floor) or held-goal (public-code
+    with the goal's amplitude spread over the held goal; not the paper's, see koi_sb3.keystates.marginal)."""
     features: Features = "relative"
     """OT features: relative (Meta-World positions relative to the object and goal, z-scored on the demos: see
     koi_sb3.features.RelativeMetaWorldFeatures) | standardized (the 39 values z-scored) | raw observations."""

@@ -145,7 +145,7 @@ def test_marginal_mass_counts_the_states_through_the_first_success(tmp_path, mon
     import numpy as np
 
     from koi_sb3.demos import Demonstration, save_demos
-    from koi_sb3.keystates import InfoFlagSemantic, compute_key_states, save_key_states
+    from koi_sb3.keystates import InfoFlagSemantic, compute_key_states, koi_weights, save_key_states
 
     rng = np.random.default_rng(0)
     success = np.arange(40) >= 4  # infos[t] comes with state t + 1: the first successful state is 5
@@ -160,6 +160,9 @@ def test_marginal_mass_counts_the_states_through_the_first_success(tmp_path, mon
     assert record["first_success"] == 5 and list(record["semantic"]) == [5] and record["through_state"] == 7
     assert record["koi_mass"] == pytest.approx(float(keys.weights[:8].sum()))
     assert record["uniform_mass"] == pytest.approx(8 / 41) and record["koi_mass"] > record["uniform_mass"]
+    held = load_script("marginal_mass").marginal_mass(run, 2, "success", "held-goal")
+    assert held["marginal"] == "held-goal" and held["koi_mass"] < record["koi_mass"]
+    assert held["koi_mass"] == pytest.approx(float(koi_weights(41, keys.semantic, keys.motion, "held-goal")[:8].sum()))
     with pytest.raises(SystemExit, match="no info flag 'is_success'"):
         load_script("marginal_mass").marginal_mass(run, 2, "is_success")
     with pytest.raises(SystemExit, match="not a KOI run directory"):
