@@ -10,6 +10,10 @@ With ``--marginal PRESET`` the run's key states are weighed with that preset ins
 marginal (``held-goal``: the goal's amplitude spread over the held goal).
 
     python benchmarks/marginal_mass.py RUN_DIR [RUN_DIR ...] [--after 10] [--marginal held-goal] [--name marginal_mass]
+    python benchmarks/marginal_mass.py --records s27_marginal_mass --marginal held-goal --name NAME
+
+``--records NAME`` reads the demos' lengths, first successes and key states from an earlier results
+file (docs/results/NAME.json) instead of run directories, for runs that are gone.
 
 Reads files only (under a second). Results: docs/results/NAME.json with the machine; a table printed last.
 """
@@ -61,9 +65,20 @@ def marginal_mass(run_dir: Path, after: int, flag: str, preset: str | None = Non
             "through_state": end - 1, "koi_mass": float(weights[:end].sum()), "uniform_mass": end / len(weights)}
 
 
+def reweighed(record: dict[str, Any], preset: str | None) -> dict[str, Any]:
+    """An earlier record of :func:`marginal_mass` with its key states weighed by ``preset``."""
+    if preset is None:
+        return record
+    weights = koi_weights(record["states"], record["semantic"], record["motion"], preset)
+    end = record["through_state"] + 1
+    return record | {"marginal": preset, "koi_mass": float(weights[:end].sum())}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("runs", nargs="+", type=Path, help="run directories with demos.npz and keystates.json")
+    parser.add_argument("runs", nargs="*", type=Path, help="run directories with demos.npz and keystates.json")
+    parser.add_argument("--records", metavar="NAME",
+                        help="reweigh the records of docs/results/NAME.json instead (their --after is kept)")
     parser.add_argument("--after", type=int, default=10, help="states past the first success to count (default 10)")
     parser.add_argument("--flag", default="success", help="the demo's info flag for success (default success)")
     parser.add_argument("--marginal", choices=MARGINAL_PRESETS,
@@ -72,7 +87,15 @@ def main() -> None:
     args = parser.parse_args()
     if args.after < 0:
         parser.error(f"--after takes a count of states >= 0; got {args.after}")
-    records = [marginal_mass(run, args.after, args.flag, args.marginal) for run in args.runs]
+    if bool(args.runs) == bool(args.records):
+        parser.error("give run directories or --records NAME, not both or neither")
+    if args.records:
+        path = REPO / "docs" / "results" / f"{args.records}.json"
+        if not path.is_file():
+            parser.error(f"--records {args.records}: no results file {path}")
+        records = [reweighed(r, args.marginal) for r in json.loads(path.read_text())["records"]]
+    else:
+        records = [marginal_mass(run, args.after, args.flag, args.marginal) for run in args.runs]
     out = REPO / "docs" / "results" / f"{args.name}.json"
     command = "python benchmarks/marginal_mass.py " + shlex.join(sys.argv[1:])
     out.write_text(json.dumps({"command": command, "machine": machine(), "date": time.strftime("%Y-%m-%d"),

@@ -163,6 +163,7 @@ def test_marginal_mass_counts_the_states_through_the_first_success(tmp_path, mon
     held = load_script("marginal_mass").marginal_mass(run, 2, "success", "held-goal")
     assert held["marginal"] == "held-goal" and held["koi_mass"] < record["koi_mass"]
     assert held["koi_mass"] == pytest.approx(float(koi_weights(41, keys.semantic, keys.motion, "held-goal")[:8].sum()))
+    assert load_script("marginal_mass").reweighed(record, "held-goal")["koi_mass"] == pytest.approx(held["koi_mass"])
     with pytest.raises(SystemExit, match="no info flag 'is_success'"):
         load_script("marginal_mass").marginal_mass(run, 2, "is_success")
     with pytest.raises(SystemExit, match="not a KOI run directory"):
