@@ -57,12 +57,12 @@ def marginal_mass(run_dir: Path, after: int, flag: str, preset: str | None = Non
         first = InfoFlagSemantic((flag,))(demo)[0]
     except ValueError as error:
         raise SystemExit(f"{demos_path}: {error}") from None
-    weights = np.asarray(keys.weights if preset is None else koi_weights(len(keys.weights), keys.semantic,
-                                                                          keys.motion, preset), dtype=float)
+    weights = np.asarray(keys.weights, dtype=float)
     end = min(len(weights), first + after + 1)
-    return {"run": str(run_dir), "marginal": preset or "the run's", "states": len(weights), "first_success": first,
-            "semantic": [int(k) for k in keys.semantic], "motion": [int(k) for k in keys.motion],
-            "through_state": end - 1, "koi_mass": float(weights[:end].sum()), "uniform_mass": end / len(weights)}
+    record = {"run": str(run_dir), "marginal": "the run's", "states": len(weights), "first_success": first,
+              "semantic": [int(k) for k in keys.semantic], "motion": [int(k) for k in keys.motion],
+              "through_state": end - 1, "koi_mass": float(weights[:end].sum()), "uniform_mass": end / len(weights)}
+    return reweighed(record, preset)
 
 
 def reweighed(record: dict[str, Any], preset: str | None) -> dict[str, Any]:
@@ -89,6 +89,8 @@ def main() -> None:
         parser.error(f"--after takes a count of states >= 0; got {args.after}")
     if bool(args.runs) == bool(args.records):
         parser.error("give run directories or --records NAME, not both or neither")
+    if args.records and not args.marginal:
+        parser.error("--records reweighs an earlier file's key states: it needs --marginal PRESET")
     if args.records:
         path = REPO / "docs" / "results" / f"{args.records}.json"
         if not path.is_file():

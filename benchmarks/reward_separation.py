@@ -128,8 +128,7 @@ def main() -> None:
                                "seconds": round(elapsed), "records": records}, indent=1) + "\n")
     print(f"{'run':60s} {'success':>7s}  {'reward':22s} {'mean succ':>9s} {'mean fail':>9s} {'AUC':>5s}")
     for record in records:
-        for name in ("env return", "run's reward", "rot (uniform)", *(f"marginal={m}" for m in args.marginal)):
-            r = record[name]
+        for name, r in ((name, r) for name, r in record.items() if isinstance(r, dict)):  # the scores, in order
             cells = [f"{v:9.2f}" if v is not None else "        -" for v in (r["mean_success"], r["mean_failure"])]
             auc_cell = f"{r['auc']:5.2f}" if r["auc"] is not None else "    -"
             print(f"{record['run'][-60:]:60s} {record['success_rate']:7.2f}  {name:22s} {' '.join(cells)} {auc_cell}")
