@@ -171,3 +171,36 @@ def test_marginal_mass_counts_the_states_through_the_first_success(tmp_path, mon
     bad = subprocess.run([sys.executable, str(SCRIPTS / "marginal_mass.py"), str(run), "--after", "-1"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--after takes a count of states >= 0; got -1" in bad.stderr
+
+
+def test_reward_separation_auc_ranks_pairs_and_counts_ties_half(monkeypatch):
+    import numpy as np
+
+    monkeypatch.syspath_prepend(str(SCRIPTS))  # it imports benchmarks/cost.py, as when run as a script
+    auc = load_script("reward_separation").auc
+    assert auc(np.array([3.0, 4.0]), np.array([1.0, 2.0])) == 1.0  # every success above every failure
+    assert auc(np.array([1.0]), np.array([2.0, 3.0])) == 0.0
+    assert auc(np.array([2.0, 5.0]), np.array([2.0, 1.0])) == pytest.approx((0.5 + 1 + 1 + 1) / 4)
+    assert auc(np.array([]), np.array([1.0])) is None and auc(np.array([1.0]), np.array([])) is None
+
+
+@pytest.mark.slow
+def test_reward_separation_scores_a_finished_run_with_its_own_and_rebuilt_key_states(demo_file, tmp_path,
+                                                                                    monkeypatch):
+    from clitools import invoke  # the CLI trains the run the script reads
+
+    run = tmp_path / "run"
+    result = invoke("train", "--steps", "200", "--out", run, "--demos", demo_file, "--set", "max_episode_steps=60",
+                    "--set", "learning_starts=100", "--set", "batch_size=32", "--bc-steps", "20",
+                    "--eval-every", "200", "--eval-episodes", "1")
+    assert result.exit_code == 0, result.output
+    monkeypatch.syspath_prepend(str(SCRIPTS))
+    record = load_script("reward_separation").separation(run, 3, 0.2, "bc", ("public-code", "held-goal"))
+    assert record["episodes"] == 3 and 0.0 <= record["success_rate"] <= 1.0
+    scores = [name for name, value in record.items() if isinstance(value, dict)]
+    assert scores == ["env return", "run's reward", "rot (uniform)", "marginal=public-code", "marginal=held-goal"]
+    # the run's saved key states are the public code's marginal, so rebuilding them scores the same
+    for side in ("mean_success", "mean_failure"):
+        assert record["marginal=public-code"][side] == pytest.approx(record["run's reward"][side])
+    returns = [record[name][side] for name in scores[1:] for side in ("mean_success", "mean_failure")]
+    assert all(value is None or value <= 0 for value in returns)  # OT rewards are costs: never above zero
