@@ -205,6 +205,12 @@ class KOIDDPG(DDPG):
             comparison stay fp32) or ``"auto"`` (bf16 only where the device has native bf16: see
             :mod:`koi_sb3.precision`); ``resolved_precision`` says which one runs.
         success_bonus: added to each step's reward in a successful episode.
+        reward_scale_episodes, reward_scale_target: with k > 1, the run's OT reward scale is
+            ``reward_scale_target / median |OT sum|`` of its first k episodes (1: the first episode
+            alone sets it, the public code's rule, which is a draw from one noisy episode:
+            docs/benchmarks.md, "The reward scale"). Let ``learning_starts`` cover the k episodes.
+            ``reward_scale_target`` should be the wrapper's target (``RewardScaler``'s, 10).
+            Not in the public code.
         reward_info_key: the info key with the episode's rewards (see the buffer); None
             lets the learner write rewards itself (``learned_reward``).
         learned_reward: OT rewards on the learner's own features, computed when each episode
@@ -257,6 +263,8 @@ class KOIDDPG(DDPG):
         margin_probes: MarginProbes = "ibrl",
         precision: Precision = "fp32",
         success_bonus: float = 0.0,
+        reward_scale_episodes: int = 1,
+        reward_scale_target: float = 10.0,
         reward_info_key: str | None = REWARD_INFO_KEY,
         learned_reward: LearnedOTReward | None = None,
         augmentation_pad: int = 4,
@@ -341,6 +349,15 @@ class KOIDDPG(DDPG):
                 raise ValueError("`demo_batch_fraction` > 0 needs the reward wrapper's demo rewards; a learned "
                                  "reward (pixels) has none: set it to 0")
             reward_info_key = None
+        if reward_scale_episodes < 1:
+            raise ValueError(f"`reward_scale_episodes` must be >= 1, got {reward_scale_episodes}")
+        if reward_scale_episodes > 1 and learned_reward is not None:
+            raise ValueError("`reward_scale_episodes` > 1 rescales the reward wrapper's episodes in the buffer; a "
+                             "learned reward (pixels) fixes its scale on its first episode: leave it at 1")
+        buffer_kwargs: dict[str, Any] = {"n_steps": n_steps, "gamma": gamma, "info_key": reward_info_key,
+                                         "success_bonus": success_bonus}
+        if reward_scale_episodes > 1:
+            buffer_kwargs |= {"scale_episodes": reward_scale_episodes, "scale_target": reward_scale_target}
         policy_kwargs = {"net_arch": [256, 256], "n_critics": 2, **(policy_kwargs or {})}
         if policy_kwargs.get("optimizer_class", th.optim.Adam) is th.optim.Adam:
             # Adam's fused kernel: the same update, 2.5x (256-unit layers) to 5x (1024) faster on a CPU.
@@ -349,8 +366,7 @@ class KOIDDPG(DDPG):
             policy, env, learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,
             batch_size=batch_size, tau=tau, gamma=gamma, train_freq=train_freq, gradient_steps=gradient_steps,
             action_noise=action_noise, replay_buffer_class=EpisodeRewardReplayBuffer,
-            replay_buffer_kwargs={"n_steps": n_steps, "gamma": gamma, "info_key": reward_info_key,
-                                  "success_bonus": success_bonus},
+            replay_buffer_kwargs=buffer_kwargs,
             policy_kwargs=policy_kwargs, tensorboard_log=tensorboard_log, verbose=verbose, seed=seed,
             device=device, _init_setup_model=False,
         )
@@ -977,7 +993,8 @@ class KOIDDPG(DDPG):
         return self.margin
 
     def run_reward_scale(self) -> float | None:
-        """The run's OT reward scale (fixed by its first episode), or None before that episode has ended."""
+        """The run's OT reward scale (fixed by its first episode, or its first ``reward_scale_episodes``), or None
+        before the first has ended."""
         return self._reward_scale()
 
     def _reward_scale(self) -> float | None:

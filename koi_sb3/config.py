@@ -183,6 +183,9 @@ class TrainConfig:
     """Floor of the standardiser's per-dimension std (observation units)."""
     reward_target: float = 10.0
     """The first episode's rewards are scaled to sum to -reward_target."""
+    reward_scale_episodes: int = 1
+    """With k > 1 the scale makes the median of the first k episodes' OT sums -reward_target, in place of the first
+    episode's alone (the public code's rule, 1); k episodes must fit in learning_starts. Not in the public code."""
     bc_steps: int = 50_000
     """Behaviour-cloning gradient steps before fine-tuning (the paper's 50,000)."""
     bc_batch_size: int = 256
@@ -318,6 +321,16 @@ class TrainConfig:
             raise ValueError("margin_probes=pure measures the calibrated margin on its probe episodes: it needs "
                              f"proposal_margin=calibrated and margin_probe_every >= 1, got {self.proposal_margin!r} "
                              f"and {self.margin_probe_every}")
+        if self.reward_scale_episodes < 1:
+            raise ValueError(f"`reward_scale_episodes` must be >= 1, got {self.reward_scale_episodes}")
+        if self.reward_scale_episodes > 1 and self.obs != "state":
+            raise ValueError(f"reward_scale_episodes={self.reward_scale_episodes} rescales the reward wrapper's "
+                             f"episodes; obs={self.obs} learns its reward: leave it at 1")
+        if self.reward_scale_episodes > 1 and self.max_episode_steps is not None \
+                and self.reward_scale_episodes * self.max_episode_steps > self.learning_starts:
+            raise ValueError(f"reward_scale_episodes={self.reward_scale_episodes} episodes of {self.max_episode_steps} "
+                             f"steps do not end before learning_starts={self.learning_starts}: the first updates "
+                             "would see rewards at a scale still moving; lower it or raise learning_starts")
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
         check_choice("demo_length", self.demo_length, DEMO_LENGTHS)

@@ -412,6 +412,37 @@ def test_one_reward_scale_per_run_shared_by_every_env(cartpole_demo):
     assert stored.sum() == pytest.approx(raw.sum() * scale, rel=1e-4)  # every episode, every env: raw x one scale
 
 
+def test_the_first_k_episodes_median_sets_the_reward_scale_for_every_env(cartpole_demo):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class RawSums(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.sums = []
+
+        def _on_step(self):
+            for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
+                if done:
+                    self.sums.append(abs(float(info["koi"]["raw_rewards"].sum())))
+            return True
+
+    envs = DummyVecEnv([lambda k=k: wrapped_cartpole(cartpole_demo, max_steps=15 + 6 * k) for k in range(2)])
+    model = KOIDDPG("MlpPolicy", envs, demos=[cartpole_demo], learning_starts=10_000, batch_size=16,
+                    buffer_size=2000, reward_scale_episodes=5, seed=0)
+    recorder = RawSums()
+    model.learn(300, callback=recorder)
+    assert len(recorder.sums) > 5
+    scale = model.replay_buffer.reward_scale
+    assert scale == pytest.approx(10.0 / np.median(recorder.sums[:5]), rel=1e-6)
+    assert scale != pytest.approx(10.0 / recorder.sums[0], rel=1e-3)  # not the first episode's
+    assert all(scaler.scale == scale for scaler in envs.get_attr("scaler"))
+
+
+def test_reward_scale_episodes_is_checked(cartpole_demo):
+    with pytest.raises(ValueError, match="reward_scale_episodes"):
+        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], reward_scale_episodes=0, **SMALL)
+
+
 def test_the_reward_scale_is_saved_with_the_model(cartpole_demo, tmp_path):
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
     model.learn(100)

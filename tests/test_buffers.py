@@ -183,3 +183,54 @@ def test_a_buffer_pickled_without_the_action_cache_still_loads():
     rows, envs = loaded.sample_slots(8)
     np.testing.assert_array_equal(loaded.cached_actions(rows, envs, lambda o: o[:, :1])[:, 0],
                                   loaded.observations[rows, envs, 0])
+
+
+def _add_scaled_episode(buffer, raw, first_scale):
+    """One episode of ``len(raw)`` steps whose wrapper payload carries ``raw`` and its env's own scale."""
+    for t, _ in enumerate(raw):
+        done = t == len(raw) - 1
+        info = {"koi": {"rewards": np.asarray(raw) * first_scale, "raw_rewards": np.asarray(raw),
+                        "scale": first_scale}} if done else {}
+        obs = np.full((1, 2), t, np.float32)
+        buffer.add(obs, obs + 0.5, np.zeros((1, 1), np.float32), np.zeros(1), np.array([done]), [info])
+
+
+def _scale_buffer(scale_episodes, buffer_size=100):
+    return EpisodeRewardReplayBuffer(buffer_size, BOX, ACTION, device="cpu", n_steps=1, gamma=GAMMA, info_key="koi",
+                                     scale_episodes=scale_episodes, scale_target=10.0)
+
+
+def test_the_scale_is_set_by_the_median_of_the_first_k_episodes_and_rewrites_them():
+    buffer = _scale_buffer(3)
+    raws = [[-0.5, -0.5], [-1.0, -3.0], [-2.0, 0.0], [-4.0, -4.0]]  # |sums| 1, 4, 2, then 8
+    scales = []
+    for raw in raws:
+        _add_scaled_episode(buffer, raw, first_scale=10.0)  # the env's own first-episode scale: 10 / 1
+        scales.append(buffer.reward_scale)
+    assert scales == [10.0, 10.0 / 2.5, 10.0 / 2.0, 10.0 / 2.0]  # medians 1, 2.5, 2; the 4th leaves it
+    np.testing.assert_allclose(buffer.rewards[:8, 0], np.concatenate(raws) * 5.0, rtol=1e-6)
+    np.testing.assert_allclose(buffer.returns_to_go[:2, 0], [-2.5 - GAMMA * 2.5, -2.5], rtol=1e-6)
+    assert buffer.ready[:8, 0].all()
+    assert len(buffer.recent_episodes(10)) == 4  # each episode counted once, however often rewritten
+
+
+def test_one_episode_keeps_the_first_episodes_scale():
+    buffer = _scale_buffer(1)
+    for raw in ([-0.5, -0.5], [-2.0, -2.0]):
+        _add_scaled_episode(buffer, raw, first_scale=10.0)
+    assert buffer.reward_scale == 10.0
+    np.testing.assert_allclose(buffer.rewards[:4, 0], [-5.0, -5.0, -20.0, -20.0])
+
+
+def test_only_the_rows_still_stored_are_rewritten():
+    buffer = _scale_buffer(3, buffer_size=5)
+    for raw in ([-1.0, -1.0], [-2.0, -2.0], [-3.0, -3.0]):  # the third wraps onto the first's row 0
+        _add_scaled_episode(buffer, raw, first_scale=5.0)
+    assert buffer.reward_scale == 10.0 / 4.0
+    np.testing.assert_allclose(buffer.rewards[:, 0], [-7.5, -2.5, -5.0, -5.0, -7.5])  # row 0: the third's
+    np.testing.assert_allclose(buffer.returns_to_go[1, 0], -2.5)
+
+
+def test_scale_episodes_must_be_positive():
+    with pytest.raises(ValueError, match="scale_episodes"):
+        _scale_buffer(0)

@@ -195,6 +195,13 @@ def test_meta_world_defaults_of_sessions_11_and_13_apply_to_state_runs_only():
     for other in (fixed, native, replace(paper, obs="pixels"), replace(paper, margin_probe_every=0)):
         assert other.margin_probe_mode() == "ibrl"
     assert native.proposal_margin == 0.0 and learner_inputs(native)(np.zeros(3)).shape == (3,)
+    # The paper preset's 6,000 seed steps hold 40 episodes of 150 steps: the scale may take all of them, not 41.
+    assert (paper.reward_scale_episodes, replace(paper, reward_scale_episodes=40).reward_scale_episodes) == (1, 40)
+    with pytest.raises(ValueError, match="reward_scale_episodes=41 episodes of 150 steps do not end before "
+                                         "learning_starts=6000"):
+        replace(paper, reward_scale_episodes=41)
+    with pytest.raises(ValueError, match="reward_scale_episodes=2 rescales the reward wrapper's episodes; obs=pixels"):
+        replace(paper, reward_scale_episodes=2, obs="pixels")
 
 
 def test_keystates_command(demo_file):
