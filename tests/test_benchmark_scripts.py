@@ -184,6 +184,30 @@ def test_reward_separation_auc_ranks_pairs_and_counts_ties_half(monkeypatch):
     assert auc(np.array([]), np.array([1.0])) is None and auc(np.array([1.0]), np.array([])) is None
 
 
+def test_reward_scale_spread_recovers_each_episodes_unscaled_ot_sum(monkeypatch):
+    import numpy as np
+    from gymnasium import spaces
+
+    from koi_sb3.buffers import EpisodeRewardReplayBuffer
+
+    box = spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32)
+    buffer = EpisodeRewardReplayBuffer(8, box, spaces.Box(-1, 1, (1,), dtype=np.float32), device="cpu", n_steps=1,
+                                       info_key="koi")
+    for raw in ([-0.5, -1.5], [-3.0, -1.0, -1.0]):
+        for t in range(len(raw)):
+            done = t == len(raw) - 1
+            info = {"koi": {"rewards": np.asarray(raw) * 5.0, "raw_rewards": np.asarray(raw), "scale": 5.0}}
+            obs = np.zeros((1, 2), np.float32)
+            buffer.add(obs, obs, np.zeros((1, 1), np.float32), np.zeros(1), np.array([done]), [info if done else {}])
+    monkeypatch.syspath_prepend(str(SCRIPTS))  # it imports benchmarks/cost.py, as when run as a script
+    script = load_script("reward_scale_spread")
+    np.testing.assert_allclose(script.episode_ot_sums(buffer), [-2.0, -5.0], rtol=1e-6)
+    for _ in range(3):  # past the buffer's 8 rows: the first episodes are gone
+        buffer.add(obs, obs, np.zeros((1, 1), np.float32), np.zeros(1), np.array([False]), [{}])
+    with pytest.raises(ValueError, match="has not wrapped around"):
+        script.episode_ot_sums(buffer)
+
+
 @pytest.mark.slow
 def test_reward_separation_scores_a_finished_run_with_its_own_and_rebuilt_key_states(demo_file, tmp_path,
                                                                                     monkeypatch):
