@@ -384,7 +384,8 @@ def test_a_user_reset_between_learn_calls_drops_the_partial_episode(cartpole_dem
     assert np.isfinite(buffer.rewards[:buffer.pos, 0][ready]).all()
 
 
-def test_one_reward_scale_per_run_shared_by_every_env(cartpole_demo):
+def _raw_reward_recorder():
+    """A callback that keeps each finished episode's unscaled OT rewards (``.raw``), in the order they end."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     class RawRewards(BaseCallback):
@@ -398,10 +399,14 @@ def test_one_reward_scale_per_run_shared_by_every_env(cartpole_demo):
                     self.raw.append(info["koi"]["raw_rewards"])
             return True
 
+    return RawRewards()
+
+
+def test_one_reward_scale_per_run_shared_by_every_env(cartpole_demo):
     envs = DummyVecEnv([lambda k=k: wrapped_cartpole(cartpole_demo, max_steps=20 + 7 * k) for k in range(4)])
     model = KOIDDPG("MlpPolicy", envs, demos=[cartpole_demo], learning_starts=10_000, batch_size=16,
                     buffer_size=2000, seed=0)
-    recorder = RawRewards()
+    recorder = _raw_reward_recorder()
     model.learn(400, callback=recorder)
     scale = model.replay_buffer.reward_scale
     assert scale > 0 and envs.get_attr("scaler")[0].scale == scale
@@ -413,28 +418,16 @@ def test_one_reward_scale_per_run_shared_by_every_env(cartpole_demo):
 
 
 def test_the_first_k_episodes_median_sets_the_reward_scale_for_every_env(cartpole_demo):
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class RawSums(BaseCallback):
-        def __init__(self):
-            super().__init__()
-            self.sums = []
-
-        def _on_step(self):
-            for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
-                if done:
-                    self.sums.append(abs(float(info["koi"]["raw_rewards"].sum())))
-            return True
-
     envs = DummyVecEnv([lambda k=k: wrapped_cartpole(cartpole_demo, max_steps=15 + 6 * k) for k in range(2)])
     model = KOIDDPG("MlpPolicy", envs, demos=[cartpole_demo], learning_starts=10_000, batch_size=16,
                     buffer_size=2000, reward_scale_episodes=5, seed=0)
-    recorder = RawSums()
+    recorder = _raw_reward_recorder()
     model.learn(300, callback=recorder)
-    assert len(recorder.sums) > 5
+    sums = [abs(float(raw.sum())) for raw in recorder.raw]
+    assert len(sums) > 5
     scale = model.replay_buffer.reward_scale
-    assert scale == pytest.approx(10.0 / np.median(recorder.sums[:5]), rel=1e-6)
-    assert scale != pytest.approx(10.0 / recorder.sums[0], rel=1e-3)  # not the first episode's
+    assert scale == pytest.approx(10.0 / np.median(sums[:5]), rel=1e-6)
+    assert scale != pytest.approx(10.0 / sums[0], rel=1e-3)  # not the first episode's
     assert all(scaler.scale == scale for scaler in envs.get_attr("scaler"))
 
 
