@@ -69,7 +69,9 @@ def bc_success(task: str, seed: int, inputs: str, bc_steps: int, episodes: int, 
     demos = [replace(d, observations=transform(d.observations)) for d in load_demos(demo_file)]
     model = build_model(config, mapped(make_task_env(config), transform), demos)
     model.pretrain_bc(bc_steps, config.bc_batch_size, config.bc_learning_rate)
-    return evaluate_success(model, mapped(make_task_env(config, evaluation=True), transform), episodes).success_rate
+    rate = evaluate_success(model, mapped(make_task_env(config, evaluation=True), transform), episodes).success_rate
+    assert rate is not None  # Meta-World reports success
+    return rate
 
 
 def main() -> None:

@@ -1,23 +1,14 @@
 """The `koi-sb3` command line (installed as the package ``koi_sb3_cli``).
 
-Importing it sets ``OMP_WAIT_POLICY=PASSIVE`` unless the environment already names a policy (an
-empty value keeps OpenMP's own default): torch's OpenMP threads then sleep between parallel regions
-instead of spinning. Beside one busy core a BC run took 4.6x as long with OpenMP's default and
-1.05x with PASSIVE, measured against one thread; on idle cores the two were level
-(docs/benchmarks.md, "What the code costs"). It is set here because OpenMP reads it once, when torch
-is first imported.
-
-It also keeps POT from loading its JAX, TensorFlow and CuPy backends (``POT_BACKEND_DISABLE_*``,
+Importing it keeps POT from loading its JAX, TensorFlow and CuPy backends (``POT_BACKEND_DISABLE_*``,
 unless set): the CLI hands POT numpy arrays only, and importing JAX (which the test extra installs)
-took about 1.5 s of every command's start. Library users keep POT's own behaviour.
+took about 1.5 s of every command's start. Library users keep POT's own behaviour. OpenMP's
+passive wait policy is set by :mod:`koi_sb3` itself, which every command imports before torch.
 """
 
 import os
 
-if "OMP_WAIT_POLICY" not in os.environ:
-    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
-elif not os.environ["OMP_WAIT_POLICY"]:
-    del os.environ["OMP_WAIT_POLICY"]  # libgomp would warn about an empty value
+import koi_sb3  # noqa: F401  (sets OMP_WAIT_POLICY before anything imports torch)
 
 for _backend in ("JAX", "TENSORFLOW", "CUPY"):
     os.environ.setdefault(f"POT_BACKEND_DISABLE_{_backend}", "1")

@@ -26,7 +26,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from koi_sb3 import config as config_module
-from koi_sb3.config import METHODS, PROTOCOLS, SEMANTIC_SOURCES, TrainConfig, checked_field_value, config_for_protocol
+from koi_sb3.config import METHODS, PROTOCOLS, TrainConfig, checked_field_value, config_for_protocol
 
 # Known third-party warnings that say nothing about a user's run: gymnasium's passive checker on
 # Meta-World's observation bounds (its boxes are loose, by design), and Meta-World's experts on
@@ -34,7 +34,7 @@ from koi_sb3.config import METHODS, PROTOCOLS, SEMANTIC_SOURCES, TrainConfig, ch
 for _module in ("gymnasium.utils.passive_env_checker", "metaworld.policies.policy"):
     warnings.filterwarnings("ignore", category=UserWarning, module=_module)
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,  # help text as written: [grid]
                   help="KOI (key-state guided online imitation) with Stable-Baselines3, on Meta-World or any "
                        "gymnasium env.")
 console = Console(soft_wrap=True)  # a message naming a path stays one line (the terminal wraps it, a log does not)
@@ -74,8 +74,9 @@ FIELD_OPTIONS = {
     "demos": "--demos", "vlm_model": "--model", "vlm_base_url": "--base-url", "semantic_flags": "--subgoal-keys",
     "semantic_indices": "--indices", "env_kwargs": "--env-kwargs", "success_key": "--success-key",
     "bc_steps": "--bc-steps", "bc_weight_mode": "--bc-weight-mode", "eval_every": "--eval-every",
-    "eval_episodes": "--eval-episodes", "keep_replay_buffer": "--keep-buffer", "steps": "--steps",
+    "eval_episodes": "--eval-episodes", "steps": "--steps",
     "api_key": "--api-key",  # not a config field: used, never saved
+    "overwrite": "--overwrite", "resume": "--resume", "keep_replay_buffer": "--keep-buffer",  # `train`'s
 }
 
 
@@ -378,7 +379,7 @@ def _minari_demos(dataset: str, episodes: int | None, config: TrainConfig | None
 @friendly_errors
 def keystates(
     demo: Annotated[Path, typer.Argument(help="Demo file (.npz) from `koi-sb3 collect`.")],
-    semantic: Annotated[str, typer.Option(help="Semantic source: " + " | ".join(SEMANTIC_SOURCES))] = "info",
+    semantic: Annotated[str, typer.Option(help=HELP["semantic"])] = "auto",
     motion: Annotated[str | None, typer.Option(help="Motion source: flow | uniform | state | none (default: flow, "
                                                "state for a demo without frames).")] = None,
     task: Annotated[str | None, typer.Option(help="Meta-World task (picks the default info flags).")] = None,
@@ -400,7 +401,7 @@ def keystates(
     """Compute key states and the KOI marginal; save JSON, a contact sheet and a marginal plot beside DEMO."""
     from koi_sb3.demos import load_demos
     from koi_sb3.keystates import compute_key_states, key_states_path, save_key_states
-    from koi_sb3.pipeline import make_semantic_source
+    from koi_sb3.pipeline import make_semantic_source, resolve_semantic
     from koi_sb3.plots import plot_key_states
     from koi_sb3.suites import get_suite
 
@@ -408,16 +409,23 @@ def keystates(
     assert task_name is not None
     # Typer gives strings; TrainConfig checks each named choice (and says which are accepted).
     options: dict[str, Any] = {"semantic": semantic, "marginal": marginal, "motion": motion}
-    config = TrainConfig(suite=suite_name, task=task_name, semantic_flags=parse_names(flags), **options)
+    config = TrainConfig(suite=suite_name, task=task_name, semantic_flags=parse_names(flags), vlm_model=model,
+                         vlm_base_url=base_url, vlm_subgoals=parse_subgoals(subgoals), **options)
     chosen_suite = get_suite(suite_name)
     chosen_suite.check_task(task_name)
     demos = load_demos(demo)
     vlm = {"model": model, "base_url": base_url, "api_key": api_key, "subgoals": parse_subgoals(subgoals)}
-    source = make_semantic_source(semantic, flags=chosen_suite.subgoal_flags(config),
+    subgoal_flags = chosen_suite.subgoal_flags(config)
+    semantic_name, why = resolve_semantic(config.semantic, subgoal_flags, demos)
+    source = make_semantic_source(semantic_name, flags=subgoal_flags,
                                   indices=parse_ints(indices, "--indices"), every=every, vlm=vlm,
                                   description=chosen_suite.task_description(task_name))
+    if config.semantic == "auto":
+        console.print(f"semantic key states: {escape(semantic_name)} ({escape(why)})")
     keys = [compute_key_states(d, source, config.motion or ("flow" if d.frames is not None else "state"),
                                config.marginal) for d in demos]
+    if config.semantic == "auto":
+        keys = [replace(k, semantic_source={**k.semantic_source, "chosen": why}) for k in keys]
     json_path = key_states_path(demo)
     save_key_states(json_path, keys)
     stem = demo.with_name(demo.stem)
@@ -450,7 +458,7 @@ def train(
     out: Annotated[Path | None, typer.Option(help="Run directory (default runs/TASK/METHOD/seedS).")] = None,
     demos: Annotated[Path | None, typer.Option(help=HELP["demos"] + " Needed with --env (`koi-sb3 collect`).")]
     = None,
-    semantic: Annotated[str, typer.Option(help=HELP["semantic"])] = "info",
+    semantic: Annotated[str, typer.Option(help=HELP["semantic"])] = "auto",
     indices: Annotated[str | None, typer.Option(help=HELP["semantic_indices"])] = None,
     flags: Annotated[str | None, typer.Option("--subgoal-keys", "--flags", help=HELP["semantic_flags"])] = None,
     motion: Annotated[str | None, typer.Option(help=HELP["motion"])] = None,
@@ -473,6 +481,8 @@ def train(
     dry_run: Annotated[bool, typer.Option(help="Print the resolved config (suite included) as JSON and exit.")]
     = False,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Start afresh where --out already holds a run (its files are "
+                                            "removed once every check has passed).")] = False,
     keep_buffer: Annotated[bool, typer.Option(help="Keep the replay buffer (about 100 MB) once the run has "
                                               "finished; it is deleted otherwise.")] = False,
 ) -> None:
@@ -501,6 +511,8 @@ def train(
     if overrides:
         config = replace(config, **overrides)
     run_dir = out or Path("runs") / path_part(config.task) / config.method / f"seed{config.seed}"
+    if resume and overwrite:
+        raise ValueError("--resume continues the run in --out and --overwrite starts it afresh: give one")
     if resume:
         stored = load_run_config(run_dir)
         for name, given_value in (("task", task or env), ("method", method)):
@@ -522,7 +534,8 @@ def train(
                      f"{config.learning_starts}: the run makes no update (lower it with --set learning_starts=N)")
     display = TrainingProgress(console)
     try:
-        result = run_training(config, run_dir, resume=resume, progress=display, steps=steps if resume else None)
+        result = run_training(config, run_dir, resume=resume, overwrite=overwrite, progress=display,
+                              steps=steps if resume else None)
     except KeyboardInterrupt:
         display.stop()
         errors.print(f"[yellow]interrupted[/yellow] before fine-tuning began: nothing to resume yet; run the same "
@@ -536,8 +549,7 @@ def train(
                       f"  koi-sb3 train --out {escape(str(run_dir))} --resume")
         raise typer.Exit(130)
     final = result.final_evaluation
-    console.print(f"final success rate: [bold]{final.success_rate:.0%}[/bold], mean return {final.mean_return:.1f}"
-                  if final else "no evaluation")
+    console.print(f"final evaluation: [bold]{final.headline()}[/bold]" if final else "no evaluation")
     console.print(f"results in [bold]{escape(str(run_dir))}[/bold]: config.json, evaluations.csv, logs/, "
                   f"final_model.zip, learning_curve.png")
 
@@ -579,7 +591,8 @@ def evaluate(
     agent = InputMappedPolicy(KOIDDPG.load(model, env=None), learner_inputs(config))
     result = evaluate_success(agent, environment, episodes)
     table = Table("task", "episodes", "success rate", "mean return")
-    table.add_row(escape(config.task), str(episodes), f"{result.success_rate:.0%}", f"{result.mean_return:.1f}")
+    rate = "unknown (the env reports no success)" if result.success_rate is None else f"{result.success_rate:.0%}"
+    table.add_row(escape(config.task), str(episodes), rate, f"{result.mean_return:.1f}")
     print_table(table)
     if save_rollout is not None:
         episode, _, _ = record_rollout(agent, environment)
@@ -596,7 +609,8 @@ def plot(
     task: Annotated[str | None, typer.Option(help="Plot only the runs of this task.")] = None,
     env: Annotated[str | None, typer.Option("--env", help="Plot only the runs of this gymnasium env.")] = None,
 ) -> None:
-    """Learning curves: success rate against env steps, mean +- 1 std over seeds, one line per method."""
+    """Learning curves: success rate (or return, for an env without success) against env steps, mean +- 1 std over
+    seeds, one line per setting (the method, and the settings in which its runs differ)."""
     from koi_sb3.plots import plot_learning_curves
     from koi_sb3.run_dir import load_run_config
 
@@ -606,11 +620,12 @@ def plot(
         if not run_dirs:
             raise ValueError(f"none of the run directories is a run of {wanted!r}")
     rows = plot_learning_curves(run_dirs, out, out.with_suffix(".csv"))
-    table = Table("task", "method", "seeds", "last step", "final success (mean +- std)")
-    for key in sorted({(r["task"], r["method"]) for r in rows}):
-        last = [r for r in rows if (r["task"], r["method"]) == key][-1]
-        table.add_row(escape(key[0]), key[1], str(last["seeds"]), str(last["step"]),
-                      f"{last['mean']:.2f} +- {last['std']:.2f}")
+    table = Table("task", "setting", "seeds", "last step", "final (mean +- std)")
+    for key in sorted({(r["task"], r["method"], r["metric"]) for r in rows}):
+        last = [r for r in rows if (r["task"], r["method"], r["metric"]) == key][-1]
+        value = (f"success {last['mean']:.2f} +- {last['std']:.2f}" if key[2] == "success_rate"
+                 else f"return {last['mean']:.1f} +- {last['std']:.1f}")
+        table.add_row(escape(key[0]), escape(key[1]), str(last["seeds"]), str(last["step"]), value)
     print_table(table)
     console.print(f"wrote [bold]{escape(str(out))}[/bold] and {escape(str(out.with_suffix('.csv')))}")
 

@@ -15,7 +15,7 @@ class TrainingProgress:
         self.console = console
         self.progress = Progress(
             TextColumn("[bold]fine-tuning"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
-            TextColumn("success {task.fields[success]}"), TimeElapsedColumn(), TextColumn("ETA"),
+            TextColumn("{task.fields[latest]}"), TimeElapsedColumn(), TextColumn("ETA"),
             TimeRemainingColumn(), console=console,
         )
         self.task_id: Any = None
@@ -23,16 +23,20 @@ class TrainingProgress:
 
     def start(self, total: int, done: int) -> None:
         self.progress.start()
-        self.task_id = self.progress.add_task("train", total=total, completed=done, success=self.latest)
+        self.task_id = self.progress.add_task("train", total=total, completed=done, latest=self.latest)
 
     def advance(self, step: int) -> None:
         self.progress.update(self.task_id, completed=step)
 
     def evaluated(self, step: int, result: Any) -> None:
-        self.latest = f"{result.success_rate:.0%}"
+        self.latest = (f"return {result.mean_return:.1f}" if result.success_rate is None
+                       else f"success {result.success_rate:.0%}")
         if self.task_id is not None:
-            self.progress.update(self.task_id, success=self.latest)
-        self.console.log(f"step {step}: success rate {result.success_rate:.0%}, return {result.mean_return:.1f}")
+            self.progress.update(self.task_id, latest=self.latest)
+        self.console.log(f"step {step}: {result.headline()}")
+
+    def note(self, text: str) -> None:
+        self.console.print(text, markup=False, highlight=False)
 
     def stop(self) -> None:
         if self.task_id is not None:

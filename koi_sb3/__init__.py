@@ -14,7 +14,17 @@ Example:
 from __future__ import annotations
 
 import importlib
+import os
 from typing import TYPE_CHECKING, Any
+
+# OpenMP reads its wait policy once, when torch is first imported: PASSIVE lets torch's threads sleep
+# between parallel regions instead of spinning (beside one busy core a BC run took 4.6x as long with
+# OpenMP's default, 1.05x with PASSIVE). Set unless the environment names a policy; an empty value
+# keeps OpenMP's own default. It takes effect where koi_sb3 is imported before torch.
+if "OMP_WAIT_POLICY" not in os.environ:
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+elif not os.environ["OMP_WAIT_POLICY"]:
+    del os.environ["OMP_WAIT_POLICY"]  # libgomp would warn about an empty value
 
 __version__ = "0.1.0"
 

@@ -44,7 +44,7 @@ from gymnasium import spaces
 from stable_baselines3 import DDPG
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
-from stable_baselines3.common.utils import obs_as_tensor, polyak_update
+from stable_baselines3.common.utils import configure_logger, obs_as_tensor, polyak_update
 from torch.nn import functional as F
 
 from koi_sb3.buffers import EpisodeRewardReplayBuffer, discounted_returns
@@ -70,7 +70,7 @@ from koi_sb3.learned_rewards import LearnedOTReward, unflatten_observations
 from koi_sb3.networks import KOIPolicy
 from koi_sb3.pixel_buffer import FrameStackReplayBuffer
 from koi_sb3.pixels import PIXELS_KEY, random_shift
-from koi_sb3.precision import autocast, resolve_precision
+from koi_sb3.precision import autocast, resolve_precision, resolve_torch_threads
 
 __all__ = ["BC_WEIGHT_MODES", "KOIDDPG", "concatenate_samples", "discounted_returns", "straight_through_clamp"]
 
@@ -96,6 +96,25 @@ def concatenate_samples(first: ReplayBufferSamples, second: ReplayBufferSamples)
     """Two batches of transitions as one, row-wise (fields that are None in either stay None)."""
     fields: Any = (None if a is None or b is None else th.cat([a, b]) for a, b in zip(first, second, strict=True))
     return ReplayBufferSamples(*fields)
+
+
+def _progress_lines(total: int, what: str) -> Any:
+    """Off a terminal, ``report(step, loss)`` that prints a line at every tenth of ``total`` steps; None on one
+    (a rich progress bar is drawn there instead)."""
+    import sys
+    import time
+
+    from rich.console import Console
+
+    if Console().is_terminal:
+        return None
+    start, every = time.monotonic(), max(total // 10, 1)
+
+    def report(step: int, loss: float) -> None:
+        if step % every == 0 or step == total:
+            print(f"{what}: {step}/{total} steps, loss {loss:.4g}, {time.monotonic() - start:.0f} s", flush=True,
+                  file=sys.stdout)
+    return report
 
 
 def _batch_size(observations: Any) -> int:
@@ -204,6 +223,10 @@ class KOIDDPG(DDPG):
             updates and BC pretraining; weights, optimiser state, targets, losses and the Q-filter
             comparison stay fp32) or ``"auto"`` (bf16 only where the device has native bf16: see
             :mod:`koi_sb3.precision`); ``resolved_precision`` says which one runs.
+        torch_threads: torch's CPU threads, set (process-wide) when the model is built or loaded on a CPU: 0
+            (auto) gives one thread for state observations, whose small networks run fastest on one and
+            many times slower on two beside a busy core, and keeps torch's default for pixels; a count sets it;
+            None leaves torch's setting alone (:func:`koi_sb3.precision.resolve_torch_threads`).
         success_bonus: added to each step's reward in a successful episode.
         reward_scale_episodes, reward_scale_target: with k > 1, the run's OT reward scale is
             ``reward_scale_target / median |OT sum|`` of its first k episodes (1: the first episode
@@ -262,6 +285,7 @@ class KOIDDPG(DDPG):
         margin_floor: MarginFloor = "none",
         margin_probes: MarginProbes = "ibrl",
         precision: Precision = "fp32",
+        torch_threads: int | None = 0,
         success_bonus: float = 0.0,
         reward_scale_episodes: int = 1,
         reward_scale_target: float = 10.0,
@@ -407,6 +431,7 @@ class KOIDDPG(DDPG):
         self._last_choice: np.ndarray | None = None
         self._acting = False
         self.precision = precision
+        self.torch_threads = torch_threads
         self.learned_reward = learned_reward
         self.augmentation_pad = augmentation_pad
         self._demo_transitions: ReplayBufferSamples | None = None
@@ -435,6 +460,9 @@ class KOIDDPG(DDPG):
         super()._setup_model()
         self.n_steps = n_steps
         self.resolved_precision = resolve_precision(self.precision, self.device)
+        threads = resolve_torch_threads(getattr(self, "torch_threads", 0), self.pixels)
+        if threads is not None and self.device.type == "cpu":
+            th.set_num_threads(threads)
         if not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"KOIDDPG needs a Box action space, got {self.action_space}")
         if getattr(self, "return_gate", 0) and self.n_envs != 1:
@@ -519,8 +547,10 @@ class KOIDDPG(DDPG):
         """Fit the actor to the demos with an MSE loss (the paper's L_BC).
 
         Afterwards the actor target equals the actor and the frozen BC actor (used by the
-        Q-filter) is this policy. Returns the loss of every step; when a logger is set
-        (``set_logger``) the loss is recorded as ``bc/loss`` every 100 steps.
+        Q-filter) is this policy. Returns the loss of every step. The loss goes to the logger as
+        ``bc/loss`` every 100 steps: the one given with ``set_logger``, else SB3's own for the
+        model's ``verbose`` and ``tensorboard_log`` (``verbose=1`` prints it). ``progress_bar``: a
+        rich progress bar on a terminal; elsewhere (a log file, CI) a line every tenth of the steps.
         """
         if len(self.demo_observations) == 0:
             raise ValueError("pretrain_bc needs demonstrations: pass `demos=` or call set_demos() first")
@@ -532,8 +562,11 @@ class KOIDDPG(DDPG):
             self.policy.encoder_trained_by_actor(True)  # the public code's BC trains the encoder too
         losses: list[float] = []
         augmented = self.pixels and self.augmentation_pad > 0
+        if not self._custom_logger:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, "KOIDDPG_bc")
         iterator: Any = range(steps)
-        if progress_bar:
+        report = _progress_lines(steps, "BC pretraining") if progress_bar else None
+        if progress_bar and report is None:
             from rich.progress import track
 
             iterator = track(iterator, description="BC pretraining")
@@ -554,7 +587,9 @@ class KOIDDPG(DDPG):
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
-            if self._custom_logger and (step + 1) % 100 == 0:
+            if report is not None:
+                report(step + 1, losses[-1])
+            if (step + 1) % 100 == 0:
                 self.logger.record("bc/loss", float(np.mean(losses[-100:])))
                 self.logger.record("bc/step", step + 1)
                 self.logger.dump(step + 1)
@@ -604,8 +639,9 @@ class KOIDDPG(DDPG):
         overhead is most of a pass (docs/benchmarks.md, "A cheaper BC step and action"). Pixels keep
         two passes (the encoder's memo is per batch).
 
-        Example:
-            >>> q_bc, q_pi = model._q_of_both(obs, bc_actions, pi_actions)  # doctest: +SKIP
+        Example (usage, not run as a doctest)::
+
+                q_bc, q_pi = model._q_of_both(obs, bc_actions, pi_actions)
         """
         if self.pixels:
             return self._q(observations, first), self._q(observations, second)
@@ -706,9 +742,10 @@ class KOIDDPG(DDPG):
 
         ``floor`` ``(B, 1)`` (Cal-QL): ``max(Q_k(s, pi(s)), floor)`` in place of ``Q_k(s, pi(s))``.
 
-        Example:
-            >>> model.conservative_penalty(obs, model.critic(obs, actions)).shape  # doctest: +SKIP
-            torch.Size([])
+        Example (usage, not run as a doctest)::
+
+                model.conservative_penalty(obs, model.critic(obs, actions)).shape
+                # torch.Size([])
         """
         with th.no_grad():
             policy_actions = self.actor(observations)
@@ -746,9 +783,10 @@ class KOIDDPG(DDPG):
         of ``pi(s)`` and ``pi_bc(s)`` has the larger Q (min over heads, ``pi``'s less ``proposal_margin``), per
         state; ``pi_bc(s)`` while the ``return_gate`` is closed (except in its probe episodes).
 
-        Example:
-            >>> model.select_actions(th.zeros((5, 39))).shape  # doctest: +SKIP
-            torch.Size([5, 4])
+        Example (usage, not run as a doctest)::
+
+                model.select_actions(th.zeros((5, 39))).shape
+                # torch.Size([5, 4])
         """
         actions = self.actor(observations)
         if not self.bc_proposals:
@@ -895,9 +933,10 @@ class KOIDDPG(DDPG):
         * ``demo_mse``: the actor's squared error on the demo actions; ``reward_scale``: the
           OT reward scale of the (first) env, when it has one.
 
-        Example:
-            >>> model.diagnostics()["demo_mse"] >= 0  # doctest: +SKIP
-            True
+        Example (usage, not run as a doctest)::
+
+                model.diagnostics()["demo_mse"] >= 0
+                # True
         """
         assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
         stats: dict[str, float] = {}
@@ -953,9 +992,10 @@ class KOIDDPG(DDPG):
         ``margin_record`` (logged as ``proposals/*``) keeps ``margin``, ``gap_actor``, ``gap_bc`` and
         ``actor_share``, the share of the window's steps with a choice where the actor's proposal acted.
 
-        Example:
-            >>> model.calibrate_proposal_margin() >= 0  # doctest: +SKIP
-            True
+        Example (usage, not run as a doctest)::
+
+                model.calibrate_proposal_margin() >= 0
+                # True
         """
         buffer = self.replay_buffer
         assert isinstance(buffer, EpisodeRewardReplayBuffer)

@@ -5,7 +5,7 @@ Example:
     >>> config.key_state_recipe()
     (None, 'none')
     >>> TrainConfig(task="drawer-open-v3").key_state_recipe()
-    ('info', 'flow')
+    ('auto', 'flow')
 """
 
 from __future__ import annotations
@@ -147,15 +147,18 @@ class TrainConfig:
     demos: str | None = None
     """Demo file (.npz); collected from the scripted expert into the run directory when None."""
     num_demos: int = 1
-    """Demonstrations to collect when `demos` is None (the paper: 1)."""
+    """Demonstrations to collect when `demos` is None (the paper: 1); a run's config.json records how many it used
+    (all of a given `demos` file's)."""
     demo_length: DemoLength = "auto"
     """Recorded expert demos: cut (Meta-World: 10 steps after the first success) | full (Meta-World: the whole
     training episode, max_episode_steps, where the expert is still successful at its end, as the public code's; where
     it has drifted off its success by then, as door-open's expert does, the expert held still from 5 steps after its
     first success to the end) | auto (the suite's choice: full for
     Meta-World, the suite's own recording elsewhere)."""
-    semantic: SemanticSourceName = "info"
-    """Semantic key-state source for koi / koi-no-mcm: info | manual | uniform | uvd | vlm."""
+    semantic: SemanticSourceName = "auto"
+    """Semantic key-state source for koi / koi-no-mcm: auto | info | manual | uniform | uvd | vlm. auto: info where
+    every demo records the suite's subgoal flags and each turns true (Meta-World, LIBERO, an env that reports
+    success), else uvd on the observations, which needs no flags (keystates.json and the CLI say which ran)."""
     semantic_indices: tuple[int, ...] = ()
     """0-based key states for semantic=manual (the last one is the goal)."""
     semantic_flags: tuple[str, ...] = ()
@@ -385,9 +388,9 @@ class TrainConfig:
             >>> TrainConfig().torch_thread_count(), TrainConfig(obs="pixels").torch_thread_count()
             (1, None)
         """
-        if self.torch_threads > 0:
-            return self.torch_threads
-        return 1 if self.obs == "state" else None
+        from koi_sb3.precision import resolve_torch_threads
+
+        return resolve_torch_threads(self.torch_threads, pixels=self.obs != "state")
 
     def key_state_recipe(self) -> tuple[str | None, MotionSource]:
         """(semantic source or None for the uniform marginal, motion source) for this method."""

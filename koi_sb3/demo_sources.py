@@ -244,10 +244,11 @@ def demos_from_robomimic(path: str | os.PathLike[str], obs_keys: Sequence[str], 
     camera to keep as ``frames`` (``(N + 1, H, W, 3)`` uint8; ``flip_images`` turns LIBERO's
     upside-down renders upright). Demos come in the order of K; ``episodes`` keeps the first ones.
 
-    Example:
-        >>> demos = demos_from_robomimic("libero_goal/put_the_bowl_on_the_plate_demo.hdf5",
-        ...                              ["joint_states", "gripper_states"], image_key="agentview_rgb",
-        ...                              flip_images=True)  # doctest: +SKIP
+    Example (usage, not run as a doctest: LIBERO's HDF5 files are not shipped)::
+
+        demos = demos_from_robomimic("libero_goal/put_the_bowl_on_the_plate_demo.hdf5",
+                                     ["joint_states", "gripper_states"], image_key="agentview_rgb",
+                                     flip_images=True)
     """
     try:
         import h5py

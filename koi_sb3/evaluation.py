@@ -1,6 +1,8 @@
 """Evaluating a policy: deterministic episodes, success at the last step, and evaluations.csv.
 
-Success is ``info["is_success"]`` at an episode's last step (every suite's envs set it).
+Success is ``info["is_success"]`` at an episode's last step, where the env reports it; an env
+that never does (Pendulum) has an unknown success rate (None, an empty cell in evaluations.csv),
+and its runs are read by their return.
 
 Example:
     >>> import gymnasium as gym
@@ -8,8 +10,8 @@ Example:
     ...     def predict(self, observation, deterministic=True):
     ...         return [0.0], None
     >>> result = evaluate_success(Zero(), gym.make("Pendulum-v1", max_episode_steps=5), episodes=2)
-    >>> result.success_rate, len(result.returns)
-    (0.0, 2)
+    >>> result.success_rate, len(result.returns)  # Pendulum reports no success
+    (None, 2)
 """
 
 from __future__ import annotations
@@ -35,12 +37,26 @@ EVALUATIONS_HEADER = ("step", "success_rate", "mean_return", "episodes")
 
 @dataclass(frozen=True)
 class EvaluationResult:
-    """Success rate (info["is_success"] at the final step) and mean env return over episodes."""
+    """Success rate (info["is_success"] at the final step; None where the env reports no success) and mean env
+    return over episodes."""
 
-    success_rate: float
+    success_rate: float | None
     mean_return: float
-    successes: tuple[bool, ...]
+    successes: tuple[bool | None, ...]
     returns: tuple[float, ...]
+
+    def headline(self) -> str:
+        """The result in words: success rate and return, or the return alone where success is unknown.
+
+        Example:
+            >>> EvaluationResult(0.5, -3.0, (True, False), (-1.0, -5.0)).headline()
+            'success rate 50%, return -3.0'
+            >>> EvaluationResult(None, -3.0, (None,), (-3.0,)).headline()
+            'return -3.0 (the env reports no success)'
+        """
+        if self.success_rate is None:
+            return f"return {self.mean_return:.1f} (the env reports no success)"
+        return f"success rate {self.success_rate:.0%}, return {self.mean_return:.1f}"
 
 
 @dataclass(frozen=True)
@@ -62,8 +78,9 @@ class InputMappedPolicy:
         return self.model.predict(self.transform(observation), deterministic=deterministic)
 
 
-def record_rollout(model: Any, env: Any) -> tuple[Demonstration, float, bool]:
-    """One deterministic episode of ``model`` in a gymnasium ``env``: (episode, return, success)."""
+def record_rollout(model: Any, env: Any) -> tuple[Demonstration, float, bool | None]:
+    """One deterministic episode of ``model`` in a gymnasium ``env``: (episode, return, success or None where the
+    last step's info has no ``is_success``)."""
     observation, _ = env.reset()
     observations, actions, done, total, info = [observation], [], False, 0.0, {}
     while not done:
@@ -77,7 +94,8 @@ def record_rollout(model: Any, env: Any) -> tuple[Demonstration, float, bool]:
     flat = np.stack([np.asarray(gym.spaces.flatten(space, o), dtype=np.float64) for o in observations])
     episode = Demonstration(flat, np.asarray(actions, dtype=np.float64).reshape(len(actions), -1),
                             frames=_newest_frames(observations))
-    return episode, total, bool(info.get("is_success", False))
+    success = info.get("is_success")
+    return episode, total, None if success is None else bool(success)
 
 
 def _newest_frames(observations: list[Any]) -> np.ndarray | None:
@@ -94,7 +112,9 @@ def evaluate_success(model: Any, env: Any, episodes: int) -> EvaluationResult:
         raise ValueError(f"the number of evaluation episodes must be >= 1, got {episodes}")
     outcomes = [record_rollout(model, env) for _ in range(episodes)]
     successes, returns = tuple(o[2] for o in outcomes), tuple(o[1] for o in outcomes)
-    return EvaluationResult(float(np.mean(successes)), float(np.mean(returns)), successes, returns)
+    known = [s for s in successes if s is not None]
+    rate = float(np.mean([bool(s) for s in successes])) if known else None  # an unreported end counts as failed
+    return EvaluationResult(rate, float(np.mean(returns)), successes, returns)
 
 
 def record_evaluation(model: Any, make_env: Callable[[], Any], episodes: int, step: int, csv_path: Path,
@@ -110,9 +130,11 @@ def record_evaluation(model: Any, make_env: Callable[[], Any], episodes: int, st
         writer = csv.writer(file)
         if new_file:
             writer.writerow(EVALUATIONS_HEADER)
-        writer.writerow([step, result.success_rate, result.mean_return, episodes])
+        writer.writerow([step, "" if result.success_rate is None else result.success_rate, result.mean_return,
+                         episodes])
     if hasattr(model, "_logger"):
-        model.logger.record("eval/success_rate", result.success_rate)
+        if result.success_rate is not None:
+            model.logger.record("eval/success_rate", result.success_rate)
         model.logger.record("eval/mean_return", result.mean_return)
     if on_result is not None:
         on_result(step, result)
@@ -130,9 +152,10 @@ def drop_evaluations_after(path: Path, step: int) -> None:
 
 
 def last_evaluation(path: Path) -> EvaluationResult | None:
-    """The last row of an evaluations.csv (success rate and mean return only)."""
+    """The last row of an evaluations.csv (success rate, None where unknown, and mean return only)."""
     rows = list(csv.DictReader(path.open()))
     if not rows:
         return None
     last = rows[-1]
-    return EvaluationResult(float(last["success_rate"]), float(last["mean_return"]), (), ())
+    rate = last["success_rate"]
+    return EvaluationResult(float(rate) if rate else None, float(last["mean_return"]), (), ())

@@ -9,7 +9,9 @@ Example:
 
 from __future__ import annotations
 
+import difflib
 import os
+import warnings
 
 # MuJoCo picks its GL backend when first imported: headless machines need EGL.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -72,10 +74,21 @@ def available_tasks() -> list[str]:
 
 
 def check_task(task: str) -> str:
-    """Return ``task`` if Meta-World knows it, else raise a ValueError listing the valid names."""
+    """Return ``task`` if Meta-World knows it, else raise a ValueError with the closest names and the valid ones.
+
+    Example:
+        >>> check_task("door-opne-v3")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown Meta-World task 'door-opne-v3' (did you mean door-open-v3 or ...?); valid tasks: ...
+    """
     tasks = available_tasks()
     if task not in tasks:
-        raise ValueError(f"unknown Meta-World task {task!r}; valid tasks: {', '.join(tasks)}")
+        close = difflib.get_close_matches(task, tasks, n=3)
+        if not close and not task.endswith("-v3"):
+            close = difflib.get_close_matches(f"{task}-v3", tasks, n=3)
+        hint = f" (did you mean {' or '.join(close)}?)" if close else ""
+        raise ValueError(f"unknown Meta-World task {task!r}{hint}; valid tasks: {', '.join(tasks)}")
     return task
 
 
@@ -174,7 +187,9 @@ def make_metaworld_env(
     kwargs: dict[str, Any] = {"env_name": task, "seed": seed, "max_episode_steps": sim_steps}
     if render:
         kwargs.update(render_mode="rgb_array", camera_name=camera, width=image_size, height=image_size)
-    env = gym.make("Meta-World/MT1", **kwargs)
+    # gymnasium's passive checker warns on every Meta-World env that its observation boxes are loose and, in the
+    # padded slots, degenerate: both by Meta-World's design, so the checker says nothing about a user's env here.
+    env = gym.make("Meta-World/MT1", disable_env_checker=True, **kwargs)
     unwrapped: Any = env.unwrapped
     unwrapped.max_path_length = sim_steps
     if render:
@@ -251,6 +266,14 @@ def run_expert_episode(env: gym.Env[Any, Any], policy: Any, max_steps: int, rend
         >>> held.num_steps, bool(held.infos["success"][-1])
         (150, True)
     """
+    with warnings.catch_warnings():
+        # Meta-World's experts warn about their own gains; their actions are clipped to the action space below.
+        warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
+        return _expert_episode(env, policy, max_steps, render, stop_after, hold_after)
+
+
+def _expert_episode(env: gym.Env[Any, Any], policy: Any, max_steps: int, render: bool, stop_after: int | None,
+                    hold_after: int | None) -> Demonstration | None:
     action_space = env.action_space
     assert isinstance(action_space, gym.spaces.Box)
     low, high = action_space.low, action_space.high

@@ -51,9 +51,9 @@ class KOIPolicy(TD3Policy):
     actions the data does not cover (Ball et al., 2023); the actor is unchanged.
 
     Example:
-        >>> from stable_baselines3.common.utils import get_schedule_fn
+        >>> from stable_baselines3.common.utils import ConstantSchedule
         >>> box = gym.spaces.Box(-1, 1, (3,))
-        >>> policy = KOIPolicy(box, box, get_schedule_fn(1e-3), net_arch=[8, 8], critic_layer_norm=True)
+        >>> policy = KOIPolicy(box, box, ConstantSchedule(1e-3), net_arch=[8, 8], critic_layer_norm=True)
         >>> [type(m).__name__ for m in policy.critic.q_networks[0]]
         ['Linear', 'LayerNorm', 'ReLU', 'Linear', 'LayerNorm', 'ReLU', 'Linear']
     """

@@ -61,6 +61,7 @@ from koi_sb3.run_dir import (
     CHECKPOINT,
     REPLAY_BUFFER,
     STATE,
+    clear_run,
     clear_unstarted_run,
     load_run_config,
     make_logger,
@@ -73,8 +74,8 @@ from koi_sb3.suites import Suite, get_suite
 from koi_sb3.wrapper import KOIRewardWrapper
 
 __all__ = ["TrainResult", "build_learned_reward", "build_model", "build_reward_env", "build_training_env",
-           "check_demos_fit", "collect_demos", "key_states_for", "learner_env", "learner_inputs", "make_learner_env",
-           "make_semantic_source", "make_task_env", "observation_demos", "train"]
+           "check_demos_fit", "collect_demos", "describe_key_states", "key_states_for", "learner_env",
+           "learner_inputs", "make_learner_env", "make_semantic_source", "make_task_env", "observation_demos", "train"]
 
 
 # ---- demonstrations and key states --------------------------------------------------------------
@@ -131,21 +132,75 @@ def make_semantic_source(name: str, *, flags: Sequence[str] = (), indices: Seque
     raise ValueError(f"unknown semantic source {name!r}; choose info, manual, uniform, uvd or vlm")
 
 
+def resolve_semantic(name: str, flags: Sequence[str], demos: Sequence[Demonstration]) -> tuple[str, str]:
+    """The semantic source ``name`` stands for on ``demos`` (``auto`` resolved), and why, in words.
+
+    ``auto`` is ``info`` where every demo records each of ``flags`` and each turns true in it, else
+    ``uvd`` on the observations, which needs no flags.
+
+    Example:
+        >>> import numpy as np
+        >>> demo = Demonstration(np.zeros((11, 3)), np.zeros((10, 1)))
+        >>> resolve_semantic("auto", ("is_success",), [demo])
+        ('uvd', "auto: the demos record no info flag 'is_success' (recorded: none), so uvd on the observations")
+        >>> resolve_semantic("manual", (), [demo])[0]
+        'manual'
+    """
+    if name != "auto":
+        return name, f"semantic={name}"
+    for demo in demos:
+        for flag in flags:
+            if flag not in demo.infos:
+                recorded = ", ".join(sorted(demo.infos)) or "none"
+                return "uvd", (f"auto: the demos record no info flag {flag!r} (recorded: {recorded}), so uvd on the "
+                               "observations")
+            if not np.any(np.asarray(demo.infos[flag]) > 0):
+                return "uvd", f"auto: info flag {flag!r} never turns true in a demo, so uvd on the observations"
+    return "info", f"auto: info flags {', '.join(flags)}"
+
+
 def key_states_for(config: TrainConfig, demos: Sequence[Demonstration]) -> list[KeyStates]:
     """The key states (and marginals) the configured method uses, one per demo.
 
     Optical flow needs frames: a demo without them takes its motion key states from state
-    changes instead (keystates.json records which).
+    changes instead. keystates.json records which sources ran (``semantic_source``), and for
+    ``semantic=auto`` why (``semantic_source["chosen"]``).
     """
     semantic_name, motion = config.key_state_recipe()
     suite = get_suite(config.suite)
+    flags = suite.subgoal_flags(config)
+    chosen = None
+    if semantic_name is not None:
+        semantic_name, chosen = resolve_semantic(semantic_name, flags, demos)
     source = None if semantic_name is None else make_semantic_source(
-        semantic_name, flags=suite.subgoal_flags(config), indices=config.semantic_indices,
+        semantic_name, flags=flags, indices=config.semantic_indices,
         every=config.semantic_every, description=suite.task_description(config.task),
         vlm={"model": config.vlm_model, "base_url": config.vlm_base_url, "subgoals": config.vlm_subgoals,
              "cache_dir": config.vlm_cache_dir})
-    return [compute_key_states(demo, source, "state" if motion == "flow" and demo.frames is None else motion,
+    keys = [compute_key_states(demo, source, "state" if motion == "flow" and demo.frames is None else motion,
                                config.marginal) for demo in demos]
+    if config.semantic == "auto" and chosen is not None:
+        keys = [replace(k, semantic_source={**k.semantic_source, "chosen": chosen}) for k in keys]
+    return keys
+
+
+def describe_key_states(key_states: Sequence[KeyStates]) -> str:
+    """One line on the key states of a run: the sources, why (``auto``) and the indices of the first demo.
+
+    Example:
+        >>> import numpy as np
+        >>> from koi_sb3.config import TrainConfig
+        >>> success = (np.arange(40) >= 30).astype(float)
+        >>> demo = Demonstration(np.zeros((41, 2)), np.zeros((40, 1)), infos={"is_success": success})
+        >>> describe_key_states(key_states_for(TrainConfig(suite="gymnasium", task="Pendulum-v1"), [demo]))
+        'key states: semantic info (auto: info flags is_success), motion state; demo 0: semantic [31], motion [1]'
+    """
+    first = key_states[0]
+    semantic = first.semantic_source.get("source", "none") if first.semantic_source else "none"
+    why = first.semantic_source.get("chosen") if first.semantic_source else None
+    motion = first.motion_source.get("source", "none") if first.motion_source else "none"
+    return (f"key states: semantic {semantic}{f' ({why})' if why else ''}, motion {motion}; demo 0: semantic "
+            f"{list(first.semantic)}, motion {list(first.motion)}")
 
 
 # ---- env and model --------------------------------------------------------------------------------
@@ -253,7 +308,8 @@ def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration],
         batch_size=config.batch_size, tau=config.tau, gamma=config.gamma, train_freq=config.train_freq,
         n_steps=config.n_steps, gradient_steps=config.gradient_steps, demo_batch_fraction=demo_batch_fraction,
         bc_on_replay=config.bc_on_replay, bc_proposals=config.bc_proposals, precision=config.precision,
-        success_bonus=config.success_bonus, reward_scale_episodes=config.reward_scale_episodes,
+        torch_threads=config.torch_threads, success_bonus=config.success_bonus,
+        reward_scale_episodes=config.reward_scale_episodes,
         reward_scale_target=config.reward_target,
         device=config.device, seed=config.seed,
         policy_kwargs=policy_kwargs_for(config.net, config.net_arch, config.n_critics,
@@ -273,7 +329,7 @@ class TrainResult:
     interrupted: bool
 
 
-def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool = False,
+def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool = False, overwrite: bool = False,
           progress: Any = None, steps: int | None = None) -> TrainResult:
     """Run the pipeline into ``run_dir``; see the CLI's `koi-sb3 train` for the files it writes.
 
@@ -281,20 +337,23 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
         config: the run's configuration (ignored on resume: the run's config.json is used).
         run_dir: the run directory (created).
         resume: continue the run in ``run_dir`` from its last checkpoint.
+        overwrite: start afresh where ``run_dir`` already holds a run (its files are removed once
+            every check has passed; other files in the folder stay).
         steps: with ``resume``, a new step budget for the run (extends a finished one).
         progress: an optional object with ``start(total, done)``, ``advance(step)`` and
-            ``evaluated(step, result)`` methods (the CLI's rich display).
+            ``evaluated(step, result)`` methods, and optionally ``note(text)`` for one-line
+            reports such as the key states chosen (the CLI's rich display).
     """
     run_dir = Path(run_dir)
     if resume:
         config = _config_to_resume(run_dir, steps)
         resume = (run_dir / STATE).is_file()  # one that never reached a checkpoint starts with its own config
-    threads = config.torch_thread_count()
-    if threads is not None:
-        import torch
-
-        torch.set_num_threads(threads)
-    demos, key_states = _load_run_inputs(run_dir, config) if resume else _start_run(run_dir, config)
+    if resume:
+        demos, key_states = _load_run_inputs(run_dir, config)
+    else:
+        config, demos, key_states = _start_run(run_dir, config, overwrite)
+    if progress is not None and hasattr(progress, "note") and key_states:
+        progress.note(describe_key_states(key_states))
     env = build_training_env(config, demos, key_states, read_state(run_dir).get("reward_scale"))
     with contextlib.closing(env):  # a rendering env holds a GL context: release it before exit
         eval_env = functools.partial(make_learner_env, config, evaluation=True)  # fresh each time: the same starts
@@ -339,20 +398,35 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
 
 
 def _config_to_resume(run_dir: Path, steps: int | None) -> TrainConfig:
-    """The stored config of a run to continue, with a new step budget written back if given."""
+    """The stored config of a run to continue, with a new step budget written back if given; a ValueError for a
+    finished run that the budget does not extend (nothing would be trained)."""
     config = load_run_config(run_dir)
+    done = read_state(run_dir).get("num_timesteps", 0)
+    if (run_dir / "final_model.zip").exists() and (steps or config.steps) <= done:
+        buffer = ("" if (run_dir / REPLAY_BUFFER).is_file() else
+                  " (only a run whose replay buffer was kept, with `keep_replay_buffer`, can be continued)")
+        raise ValueError(f"{run_dir} is a finished run of {done} steps: give a larger `steps` to continue it"
+                         f"{buffer}, or pass `overwrite` (without `resume`) to start it afresh")
     if steps is not None and steps != config.steps:
         config = replace(config, steps=steps)
         write_config(run_dir, config)
     return config
 
 
-def _start_run(run_dir: Path, config: TrainConfig) -> tuple[list[Demonstration], list[KeyStates]]:
-    """Check everything, then write config.json and keystates.json of a new run (recording demos if needed)."""
+def _start_run(run_dir: Path, config: TrainConfig, overwrite: bool = False
+               ) -> tuple[TrainConfig, list[Demonstration], list[KeyStates]]:
+    """Check everything, then write config.json and keystates.json of a new run (recording demos if needed).
+
+    The config written (and returned) records ``num_demos`` as the number of demos the run uses.
+    """
     suite = get_suite(config.suite)
     suite.check(config)
-    if (run_dir / "final_model.zip").exists() or (run_dir / STATE).is_file():
-        raise FileExistsError(f"{run_dir} already holds a run: resume it, or choose another run directory")
+    held = (run_dir / "final_model.zip").exists() or (run_dir / STATE).is_file()
+    if held and not overwrite:
+        raise FileExistsError(_held_run_message(run_dir))
+    recorded_demos = not config.demos
+    if held:
+        clear_run(run_dir, recorded_demos=recorded_demos)  # only once the checks above have passed
     demo_path = Path(config.demos) if config.demos else run_dir / "demos.npz"
     if config.demos and not demo_path.is_file():
         raise FileNotFoundError(f"demo file {demo_path} does not exist (`demos`)")
@@ -368,9 +442,30 @@ def _start_run(run_dir: Path, config: TrainConfig) -> tuple[list[Demonstration],
     if key_states is None:
         demos = _check_demos(suite, config, suite.record_expert_demos(config, config.num_demos, demo_path), demo_path)
         key_states = key_states_for(config, demos)
+    config = replace(config, num_demos=len(demos))
     write_config(run_dir, config)
     save_key_states(run_dir / "keystates.json", key_states)
-    return demos, key_states
+    return config, demos, key_states
+
+
+def _held_run_message(run_dir: Path) -> str:
+    """What to do about a run directory that already holds a run: start afresh, go elsewhere, or continue."""
+    state = read_state(run_dir)
+    finished = (run_dir / "final_model.zip").exists()
+    try:
+        budget = load_run_config(run_dir).steps
+    except (FileNotFoundError, ValueError, TypeError):
+        budget = None
+    if finished:
+        where = f"a finished run of {budget} steps" if budget is not None else "a finished run"
+        extend = ("`resume` with a larger `steps` continues it" +
+                  ("" if (run_dir / REPLAY_BUFFER).is_file() else
+                   " only where its replay buffer was kept (`keep_replay_buffer`), which this one was not"))
+    else:
+        where = f"a run stopped at step {state.get('num_timesteps', 0)}"
+        extend = "`resume` continues it"
+    return (f"{run_dir} already holds {where}: pass `overwrite` to start it afresh, choose another run directory, "
+            f"or {extend}")
 
 
 def _check_demos(suite: Suite, config: TrainConfig, demos: list[Demonstration], path: Path) -> list[Demonstration]:

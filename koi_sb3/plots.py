@@ -9,7 +9,7 @@ Example (two seeds of one method, from run directories as `koi-sb3 train` writes
     >>> for seed, rates in enumerate([(0.0, 1.0), (0.0, 0.0)]):
     ...     run = root / f"seed{seed}"
     ...     run.mkdir()
-    ...     _ = (run / "config.json").write_text(json.dumps({"task": "drawer-open-v3", "method": "koi"}))
+    ...     _ = (run / "config.json").write_text(json.dumps({"task": "drawer-open-v3", "method": "koi", "seed": seed}))
     ...     rows = "".join(f"{step},{rate},0,1\n" for step, rate in zip((0, 1000), rates))
     ...     _ = (run / "evaluations.csv").write_text("step,success_rate,mean_return,episodes\n" + rows)
     >>> rows = plot_learning_curves(sorted(root.glob("seed*")), root / "curves.png")
@@ -24,6 +24,7 @@ import json
 import os
 from collections import defaultdict
 from collections.abc import Callable, Sequence
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -39,8 +40,9 @@ from koi_sb3.demos import Demonstration
 from koi_sb3.keystates import KeyStates
 from koi_sb3.rewards import OTResult, ot_rewards
 
-__all__ = ["DIAGNOSTIC_PANELS", "learning_curve_data", "plot_diagnostics", "plot_key_states", "plot_learning_curves",
-           "plot_reward_comparison", "read_diagnostics", "read_run"]
+__all__ = ["DIAGNOSTIC_PANELS", "PANEL_NOTES", "diagnostics_figure", "learning_curve_data", "plot_diagnostics",
+           "plot_key_states", "plot_learning_curves", "plot_reward_comparison", "read_diagnostics", "read_evaluations",
+           "read_run", "setting_labels"]
 
 # Env-step ticks as 12.5k rather than 12500: the full numbers run into each other.
 STEPS_FORMATTER = FuncFormatter(lambda steps, _: f"{steps / 1000:g}k" if steps else "0")
@@ -56,6 +58,22 @@ DIAGNOSTIC_PANELS: dict[str, tuple[str, ...]] = {
                                    "proposals/actor_share"),
 }
 
+# What each panel of plot_diagnostics shows, written under its title, and whether its values are shares in [0, 1]
+# (drawn on a fixed 0-1 axis, so that one episode's dip from 1.0 to 0.97 does not fill the panel).
+PANEL_NOTES: dict[str, tuple[str, bool]] = {
+    "critic against returns": ("Q of the replay data's actions against the returns they got;\n"
+                               "Q far above mc_return: the critic overrates", False),
+    "BC weight and preference": ("lambda: weight of the BC term; frac_policy_preferred:\n"
+                                 "share of states where the critic rates the actor above BC", True),
+    "actor against BC": ("demo_mse: the actor's error on the demo actions;\n"
+                         "policy_shift: how far it moved from BC where it goes", False),
+    "success of training episodes": ("share of the last 100 training episodes\n(with exploration noise) "
+                                     "that succeeded", True),
+    "return gate (OT returns)": ("mean OT return of the gate's probes against BC's", False),
+    "calibrated proposal margin": ("gap_*: the critic's overrating of each proposal's choices;\n"
+                                   "margin: what the actor must beat BC by", False),
+}
+
 
 def _save(figure: Any, path: str | os.PathLike[str]) -> Path:
     path = Path(path)
@@ -66,76 +84,139 @@ def _save(figure: Any, path: str | os.PathLike[str]) -> Path:
 
 
 def read_run(run_dir: Path) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
-    """A run's config and its evaluations: ``(config, steps (E,), success rates (E,))``, sorted by step."""
+    """A run's config and its evaluations: ``(config, steps (E,), success rates (E,))``, sorted by step; a success
+    rate the env did not report is NaN (:func:`read_evaluations` reads the return instead)."""
+    config, steps, values, _ = read_evaluations(run_dir, "success_rate")
+    return config, steps, values
+
+
+def read_evaluations(run_dir: Path, metric: str = "auto") -> tuple[dict[str, Any], np.ndarray, np.ndarray, str]:
+    """``(config, steps (E,), values (E,), metric)`` of a run's evaluations.csv, sorted by step.
+
+    ``metric``: ``success_rate``, ``mean_return``, or ``auto``: the success rate where the env reported one,
+    else the return (an env without a success signal, such as Pendulum).
+    """
     config_path, evaluations = run_dir / "config.json", run_dir / "evaluations.csv"
     if not config_path.is_file() or not evaluations.is_file():
         raise FileNotFoundError(f"{run_dir} is not a finished run directory (needs config.json and evaluations.csv)")
     config = json.loads(config_path.read_text())
     rows = list(csv.DictReader(evaluations.open()))
+    if metric == "auto":
+        metric = "success_rate" if any(r["success_rate"] for r in rows) or not rows else "mean_return"
     steps = np.array([float(r["step"]) for r in rows])
-    success = np.array([float(r["success_rate"]) for r in rows])
+    values = np.array([float(r[metric]) if r[metric] else np.nan for r in rows])
     order = np.argsort(steps, kind="stable")
-    return config, steps[order], success[order]
+    return config, steps[order], values[order], metric
+
+
+# config.json fields that do not make two runs different settings: the seed, where files are, bookkeeping.
+NOT_A_SETTING = frozenset({"seed", "demos", "keep_replay_buffer", "keep_checkpoints", "checkpoint_every",
+                           "torch_threads", "device", "vlm_cache_dir", "diagnostics_every"})
+
+
+def setting_labels(run_dirs: Sequence[Path], configs: Sequence[dict[str, Any]]) -> list[str]:
+    """A label per run: its method, and the config fields in which runs of its task and method differ.
+
+    Runs of one label are seeds of one setting; two runs of one label with the same seed are refused.
+
+    Example:
+        >>> runs = [Path("a"), Path("b"), Path("c")]
+        >>> configs = [{"task": "t", "method": "koi", "seed": 0, "bc_steps": 10},
+        ...            {"task": "t", "method": "koi", "seed": 0, "bc_steps": 20},
+        ...            {"task": "t", "method": "koi", "seed": 1, "bc_steps": 20}]
+        >>> setting_labels(runs, configs)
+        ['koi (bc_steps=10)', 'koi (bc_steps=20)', 'koi (bc_steps=20)']
+    """
+    from koi_sb3.config import TrainConfig
+
+    known = {f.name for f in fields(TrainConfig)} - NOT_A_SETTING
+    labels = []
+    for config in configs:
+        peers = [c for c in configs if (c.get("task"), c.get("method")) == (config.get("task"), config.get("method"))]
+        differing = sorted(k for k in known if any(c.get(k) != config.get(k) for c in peers))
+        details = ", ".join(f"{k}={json.dumps(config.get(k))}" for k in differing)
+        labels.append(f"{config['method']} ({details})" if details else str(config["method"]))
+    seen: dict[tuple[Any, str, Any], Path] = {}
+    for run_dir, config, label in zip(run_dirs, configs, labels, strict=True):
+        key = (config.get("task"), label, config.get("seed"))
+        if key in seen:
+            raise ValueError(f"{seen[key]} and {run_dir} are both seed {config.get('seed')} of {label} on "
+                             f"{config.get('task')}: give one run directory per seed of a setting")
+        seen[key] = run_dir
+    return labels
 
 
 def learning_curve_data(run_dirs: Sequence[str | os.PathLike[str]],
                         label_of: Callable[[Path, dict[str, Any]], str] | None = None) -> list[dict[str, Any]]:
-    """Success rate against env steps, mean and std over the seeds of each (task, method).
+    """Success rate (or, for envs that report no success, the mean return) against env steps, mean and std over
+    the seeds of each (task, setting).
 
-    ``label_of(run_dir, config)`` names a run's group (its method when None), so that
-    variants of one method can be compared.
+    ``label_of(run_dir, config)`` names a run's group; when None, runs are grouped by setting
+    (:func:`setting_labels`: the method, and the config fields in which runs of a method differ),
+    and two runs of one setting with the same seed are refused.
 
     Each run's evaluations are interpolated linearly onto the union of all runs' steps
     of the group (held constant past a run's last evaluation).
 
     Returns:
-        Rows ``{"task", "method", "step", "mean", "std", "seeds"}``.
+        Rows ``{"task", "method", "metric", "step", "mean", "std", "seeds"}`` (``metric``: ``success_rate`` or
+        ``mean_return``).
     """
-    groups: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
-    for run_dir in run_dirs:
-        config, steps, success = read_run(Path(run_dir))
-        label = config["method"] if label_of is None else label_of(Path(run_dir), config)
+    paths = [Path(run_dir) for run_dir in run_dirs]
+    evaluations = [read_evaluations(path) for path in paths]
+    configs = [config for config, *_ in evaluations]
+    labels = (setting_labels(paths, configs) if label_of is None
+              else [label_of(path, config) for path, config in zip(paths, configs, strict=True)])
+    groups: dict[tuple[str, str, str], list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
+    for (config, steps, values, metric), label in zip(evaluations, labels, strict=True):
         if len(steps):
-            groups[(config["task"], label)].append((steps, success))
+            groups[(config["task"], label, metric)].append((steps, values))
     rows = []
-    for (task, method), runs in sorted(groups.items()):
+    for (task, method, metric), runs in sorted(groups.items()):
         grid = np.unique(np.concatenate([steps for steps, _ in runs]))
-        curves = np.stack([np.interp(grid, steps, success) for steps, success in runs])
+        curves = np.stack([np.interp(grid, steps, values) for steps, values in runs])
         for i, step in enumerate(grid):
-            rows.append({"task": task, "method": method, "step": int(step), "mean": float(curves[:, i].mean()),
-                         "std": float(curves[:, i].std()), "seeds": len(runs)})
+            rows.append({"task": task, "method": method, "metric": metric, "step": int(step),
+                         "mean": float(curves[:, i].mean()), "std": float(curves[:, i].std()), "seeds": len(runs)})
     return rows
 
 
 def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]], out_png: str | os.PathLike[str],
                          out_csv: str | os.PathLike[str] | None = None,
                          label_of: Callable[[Path, dict[str, Any]], str] | None = None) -> list[dict[str, Any]]:
-    """One panel per task, one line per method: mean success rate +- 1 std over seeds."""
+    """One panel per task (and metric), one line per setting: mean success rate (the return where the env reports
+    no success) +- 1 std over seeds, with the BC level (step 0) dotted."""
     rows = learning_curve_data(run_dirs, label_of)
     if not rows:
         raise ValueError("no evaluations found in the given run directories")
-    tasks = sorted({r["task"] for r in rows})
-    figure, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.6), squeeze=False)
-    for axis, task in zip(axes[0], tasks, strict=True):
-        for method in sorted({r["method"] for r in rows if r["task"] == task}):
-            data = [r for r in rows if r["task"] == task and r["method"] == method]
+    panels = sorted({(r["task"], r["metric"]) for r in rows})
+    figure, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
+    for axis, (task, metric) in zip(axes[0], panels, strict=True):
+        success = metric == "success_rate"
+        for method in sorted({r["method"] for r in rows if (r["task"], r["metric"]) == (task, metric)}):
+            data = [r for r in rows if (r["task"], r["method"], r["metric"]) == (task, method, metric)]
             steps = np.array([r["step"] for r in data])
             mean, std = np.array([r["mean"] for r in data]), np.array([r["std"] for r in data])
             seeds = data[0]["seeds"]
-            line = axis.plot(steps, mean, label=f"{method} ({seeds} seed{'' if seeds == 1 else 's'})")[0]
-            axis.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2,
-                              color=line.get_color())
-            if steps[0] == 0 and method != "bc":  # the evaluation before fine-tuning is the BC policy's
+            line = axis.plot(steps, mean, marker="o" if len(steps) < 3 else None,
+                             label=f"{method} ({seeds} seed{'' if seeds == 1 else 's'})")[0]
+            low, high = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if success else (mean - std, mean + std)
+            axis.fill_between(steps, low, high, alpha=0.2, color=line.get_color())
+            if steps[0] == 0 and not method.startswith("bc"):  # the evaluation before fine-tuning is BC's
                 axis.axhline(mean[0], color=line.get_color(), linestyle=":", alpha=0.8,
-                             label=f"{method} at step 0 (BC): {mean[0]:.2f}")
-        axis.set(title=task, xlabel="env steps", ylabel="success rate", ylim=(-0.05, 1.05))
+                             label=f"{method} at step 0 (BC): {mean[0]:.2f}" if success
+                             else f"{method} at step 0 (BC): {mean[0]:.1f}")
+        if success:
+            axis.set(title=task, xlabel="env steps", ylabel="success rate", ylim=(-0.05, 1.05))
+        else:
+            axis.set(title=f"{task} (the env reports no success)", xlabel="env steps", ylabel="mean return")
         axis.xaxis.set_major_formatter(STEPS_FORMATTER)
         axis.grid(alpha=0.3)
         axis.legend(fontsize=8)
     _save(figure, out_png)
     if out_csv is not None:
         with atomic_path(out_csv, suffix=".csv") as temporary, open(temporary, "w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=["task", "method", "step", "mean", "std", "seeds"])
+            writer = csv.DictWriter(file, fieldnames=["task", "method", "metric", "step", "mean", "std", "seeds"])
             writer.writeheader()
             writer.writerows(rows)
     return rows
@@ -167,18 +248,38 @@ def plot_diagnostics(run_dir: str | os.PathLike[str], out_png: str | os.PathLike
     data = read_diagnostics(run_dir)
     if not data:
         raise ValueError(f"no diagnostics logged in {run_dir}/logs (KOIDDPG logs them every diagnostics_every steps)")
+    _save(diagnostics_figure(data), out_png)
+    return data
+
+
+def diagnostics_figure(data: dict[str, tuple[np.ndarray, np.ndarray]]) -> Any:
+    """The figure of :func:`plot_diagnostics` for ``{record: (steps, values)}``: one panel per question with its
+    meaning under the title, shares on a 0-1 axis, every panel over the run's whole span of steps, and a series
+    of one record marked and labelled with its value."""
     panels = {title: keys for title, keys in DIAGNOSTIC_PANELS.items() if any(key in data for key in keys)}
-    figure, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.4), squeeze=False)
+    all_steps = np.concatenate([steps for steps, _ in data.values()])
+    span = (float(all_steps.min()), float(all_steps.max()))
+    margin = max((span[1] - span[0]) * 0.04, 500.0)  # one record still sits where it was made
+    figure, axes = plt.subplots(1, len(panels), figsize=(4.8 * len(panels), 3.8), squeeze=False)
     for axis, (title, keys) in zip(axes[0], panels.items(), strict=True):
+        note, share = PANEL_NOTES.get(title, ("", False))
         for key in keys:
-            if key in data:
-                axis.plot(*data[key], label=key.split("/")[1], marker=".")
-        axis.set(title=title, xlabel="env steps")
+            if key not in data:
+                continue
+            steps, values = data[key]
+            name = key.split("/")[1]
+            label = f"{name} = {values[0]:.3g} (one record)" if len(steps) == 1 else name
+            axis.plot(steps, values, label=label, marker="o" if len(steps) == 1 else ".")
+        axis.set_title(f"{title}\n\n", fontsize=10)  # room for the two-line note under it
+        axis.text(0.5, 1.01, note, transform=axis.transAxes, ha="center", va="bottom", fontsize=7, color="0.3")
+        axis.set(xlabel="env steps", xlim=(span[0] - margin, span[1] + margin))
+        if share:
+            axis.set_ylim(-0.05, 1.05)
         axis.xaxis.set_major_formatter(STEPS_FORMATTER)
         axis.grid(alpha=0.3)
-        axis.legend(fontsize=8)
-    _save(figure, out_png)
-    return data
+        axis.legend(fontsize=7)
+    figure.tight_layout()
+    return figure
 
 
 def plot_key_states(demo: Demonstration, keys: KeyStates, sheet_png: str | os.PathLike[str],

@@ -25,7 +25,8 @@ import torch as th
 
 from koi_sb3.choices import PRECISIONS, Precision
 
-__all__ = ["PRECISIONS", "Precision", "autocast", "native_bf16", "read_cpu_flags", "resolve_precision"]
+__all__ = ["PRECISIONS", "Precision", "autocast", "native_bf16", "read_cpu_flags", "resolve_precision",
+           "resolve_torch_threads"]
 
 # CPU flags (Linux /proc/cpuinfo names) of native bf16 matrix arithmetic.
 BF16_CPU_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
@@ -71,3 +72,25 @@ def autocast(device: th.device, precision: str) -> Iterator[None]:
         return
     with th.autocast(device_type=device.type, dtype=th.bfloat16):
         yield
+
+
+def resolve_torch_threads(requested: int | None, pixels: bool) -> int | None:
+    """The CPU threads torch should use, or None to leave torch's own setting alone.
+
+    ``requested``: a count (>= 1) as given; 0 (auto): one for state observations, whose small
+    networks lose more to a second thread's waits than they gain (13-16x slower beside a busy
+    core, docs/benchmarks.md), torch's default (a thread per core) for pixels; None: torch's setting.
+
+    Example:
+        >>> resolve_torch_threads(0, pixels=False), resolve_torch_threads(0, pixels=True)
+        (1, None)
+        >>> resolve_torch_threads(4, pixels=True)
+        4
+    """
+    if requested is None:
+        return None
+    if requested < 0:
+        raise ValueError(f"`torch_threads` must be >= 0 (0: auto) or None, got {requested}")
+    if requested > 0:
+        return requested
+    return None if pixels else 1

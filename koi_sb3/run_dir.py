@@ -38,9 +38,9 @@ from typing import Any
 from koi_sb3._files import atomic_path, atomic_write_text
 from koi_sb3.config import TrainConfig, config_from_json, dumps
 
-__all__ = ["CHECKPOINT", "REPLAY_BUFFER", "SPEED_FLAGS", "clear_unstarted_run", "cpu_record", "describe_cpu",
-           "kept_checkpoint_path", "load_run_config", "make_logger", "resolved_config_json", "run_metadata",
-           "save_checkpoint", "write_config", "write_final_model"]
+__all__ = ["CHECKPOINT", "REPLAY_BUFFER", "SPEED_FLAGS", "clear_run", "clear_unstarted_run", "cpu_record",
+           "describe_cpu", "kept_checkpoint_path", "load_run_config", "make_logger", "resolved_config_json",
+           "run_metadata", "save_checkpoint", "write_config", "write_final_model"]
 
 CHECKPOINT = Path("checkpoints") / "latest.zip"
 REPLAY_BUFFER = Path("checkpoints") / "latest_replay_buffer.pkl"
@@ -196,6 +196,23 @@ def clear_unstarted_run(run_dir: Path) -> None:
     for name in ("config.json", "keystates.json", "evaluations.csv", "learning_curve.png", "diagnostics.png"):
         (run_dir / name).unlink(missing_ok=True)
     shutil.rmtree(run_dir / "logs", ignore_errors=True)
+
+
+# Everything `koi-sb3 train` writes into a run directory (demos.npz only when the run recorded them).
+RUN_FILES = ("config.json", "keystates.json", "evaluations.csv", "final_model.zip", "learning_curve.png",
+             "diagnostics.png", "error.txt")
+RUN_FOLDERS = ("logs", "checkpoints")
+
+
+def clear_run(run_dir: Path, *, recorded_demos: bool) -> None:
+    """Remove a run's own files from ``run_dir`` so that a new run starts there; other files stay.
+
+    ``recorded_demos``: the run recorded its demos into ``run_dir/demos.npz``, which goes too.
+    """
+    for name in (*RUN_FILES, *(("demos.npz",) if recorded_demos else ())):
+        (run_dir / name).unlink(missing_ok=True)
+    for name in RUN_FOLDERS:
+        shutil.rmtree(run_dir / name, ignore_errors=True)
 
 
 def write_final_model(model: Any, run_dir: Path) -> Path:

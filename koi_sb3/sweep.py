@@ -286,10 +286,11 @@ def _stop_with_parent(parent_pid: int) -> None:
 def worker_pool(workers: int) -> ProcessPoolExecutor:
     """``workers`` spawned processes, one thread each, that stop when this process does.
 
-    Example:
-        >>> with worker_pool(1) as pool:  # doctest: +SKIP
-        ...     pool.submit(sum, [1, 2]).result()
-        3
+    Example (usage, not run as a doctest)::
+
+            with worker_pool(1) as pool:
+                pool.submit(sum, [1, 2]).result()
+            # 3
     """
     if workers < 1:
         raise ValueError(f"`workers` must be >= 1, got {workers}")

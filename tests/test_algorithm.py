@@ -918,3 +918,40 @@ def test_set_training_mode_skips_the_walk_only_when_actor_and_critic_are_already
     assert walks == [False, False] and not any(m.training for m in model.actor.modules())
     model.policy.set_training_mode(True)
     assert model.policy.training and all(m.training for m in [*model.actor.modules(), *model.critic.modules()])
+
+
+def test_one_soft_target_update_moves_every_target_parameter_tau_of_the_way(cartpole_demo):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], tau=0.01, **SMALL)
+    model.pretrain_bc(steps=20)
+    model.learn(120)  # past learning_starts: an update trains the critic and the actor
+    pairs = [(model.critic, model.critic_target), (model.actor, model.actor_target)]
+    old = [[p.detach().clone() for p in target.parameters()] for _, target in pairs]
+    model.train(gradient_steps=1, batch_size=32)
+    for (online, target), before in zip(pairs, old, strict=True):
+        for parameter, moved, was in zip(online.parameters(), target.parameters(), before, strict=True):
+            th.testing.assert_close(moved, 0.99 * was + 0.01 * parameter.detach(), rtol=0, atol=1e-7)
+        assert any(not th.equal(m, w) for m, w in zip(target.parameters(), before, strict=True))
+
+
+def test_a_state_learner_runs_on_one_torch_thread_unless_told_otherwise(cartpole_demo):
+    threads = th.get_num_threads()
+    try:
+        th.set_num_threads(2)
+        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
+        assert th.get_num_threads() == 1  # the library is as fast as the CLI by default
+        th.set_num_threads(2)
+        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], torch_threads=None, **SMALL)
+        assert th.get_num_threads() == 2
+        with pytest.raises(ValueError, match="torch_threads"):
+            KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], torch_threads=-1, **SMALL)
+    finally:
+        th.set_num_threads(threads)
+
+
+def test_bc_progress_off_a_terminal_is_a_line_every_tenth_and_verbose_logs_the_loss(cartpole_demo, capsys):
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], verbose=1, **SMALL)
+    model.pretrain_bc(steps=200, progress_bar=True)
+    lines = capsys.readouterr().out.splitlines()
+    progress = [line for line in lines if line.startswith("BC pretraining: ")]
+    assert [line.split()[2] for line in progress] == [f"{k * 20}/200" for k in range(1, 11)]
+    assert sum(line.startswith("| bc/") for line in lines) == 2, lines  # SB3's stdout logger, every 100 steps

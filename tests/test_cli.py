@@ -29,7 +29,13 @@ def test_every_command_has_help(command):
 def test_unknown_task_lists_valid_ones(tmp_path):
     result = invoke("collect", "--task", "drawer-opn-v3", "--out", tmp_path)
     assert result.exit_code == 2
-    assert "unknown Meta-World task 'drawer-opn-v3'" in result.output and "drawer-open-v3" in result.output
+    assert "unknown Meta-World task 'drawer-opn-v3' (did you mean drawer-open-v3" in result.output
+    assert "valid tasks: assembly-v3" in result.output
+
+
+def test_help_shows_square_brackets_as_written():
+    result = invoke("--help")
+    assert result.exit_code == 0 and "Run every combination of a spec's [grid]" in " ".join(result.output.split())
 
 
 def test_small_bad_inputs(tmp_path, demo_file):
@@ -79,7 +85,8 @@ def test_dry_run_shows_what_it_resolved(tmp_path):
     data = json.loads(invoke("train", "--method", "koi-no-mcm", "--set", "learning_rate=1", "--set",
                              "task_variation=null", "--out", tmp_path / "r", "--dry-run").output)
     assert data["out"] == str(tmp_path / "r") and data["resolved_motion"] == "none"
-    assert data["resolved_semantic"] == "info" and data["learning_rate"] == 1.0 and data["task_variation"] is None
+    assert data["resolved_semantic"] == "auto"  # resolved on the demos, when the run has them
+    assert data["learning_rate"] == 1.0 and data["task_variation"] is None
 
 
 def test_dry_run_prints_resolved_config():
@@ -226,7 +233,16 @@ def test_train_evaluate_reward_plot(demo_file, tmp_path):
     assert not (run / "checkpoints" / "latest_replay_buffer.pkl").exists()  # finished: nothing will resume it
     assert not list((run / "checkpoints").glob("step_*.zip"))  # keep_checkpoints is off by default
     again = invoke("train", "--steps", "400", "--out", run, "--demos", demo_file)
-    assert again.exit_code == 2 and "already holds a run" in again.output
+    assert again.exit_code == 2 and "already holds a finished run of 400 steps: pass `--overwrite`" in again.output
+    assert "`--resume` with a larger `--steps`" in again.output and "`--keep-buffer`" in again.output
+    (run / "notes.txt").write_text("mine")
+    again = invoke("train", "--steps", "400", "--out", run, "--demos", demo_file, "--overwrite", *TINY)
+    assert again.exit_code == 0, again.output
+    assert [int(row["step"]) for row in csv.DictReader((run / "evaluations.csv").open())] == [0, 200, 400]
+    assert (run / "notes.txt").read_text() == "mine"  # only the run's own files are replaced
+    again = invoke("train", "--out", run, "--resume")
+    assert again.exit_code == 2 and "is a finished run of 400 steps: give a larger `--steps`" in again.output
+    assert "`--keep-buffer`" in again.output and "pass `--overwrite`" in again.output
 
     rollout = tmp_path / "rollout.npz"
     result = invoke("evaluate", run / "final_model.zip", "--episodes", "1", "--save-rollout", rollout)

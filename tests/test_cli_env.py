@@ -46,7 +46,7 @@ def test_pendulum_with_a_scripted_controller(tmp_path):
     run = tmp_path / "run"
     result = invoke("train", "--env", "Pendulum-v1", "--demos", demos / "demos.npz", "--steps", 300, "--semantic",
                     "uniform", "--set", "max_episode_steps=50", "--keep-buffer", "--out", run, *TINY)
-    assert result.exit_code == 0 and "final success rate" in result.output, result.output
+    assert result.exit_code == 0 and "final evaluation" in result.output, result.output
     config = json.loads((run / "config.json").read_text())
     assert (config["suite"], config["task"], config["protocol"], config["features"]) == (
         "gymnasium", "Pendulum-v1", "native", "standardized")
@@ -95,7 +95,8 @@ def test_an_env_class_from_a_module_with_kwargs_and_info_subgoals(tmp_path):
                     "centred,is_success", "--out", run, *TINY)
     assert result.exit_code == 0, result.output
     keys = json.loads((run / "keystates.json").read_text())["demos"][0]
-    assert keys["semantic_source"] == {"source": "info", "flags": ["centred", "is_success"]}
+    assert keys["semantic_source"] == {"source": "info", "flags": ["centred", "is_success"],
+                                       "chosen": "auto: info flags centred, is_success"}
     assert keys["motion_source"]["source"] == "flow"  # the demo has frames
     assert [row.split(",")[0] for row in (run / "evaluations.csv").read_text().split()[1:]] == ["0", "150"]
 
@@ -141,8 +142,37 @@ def test_bad_input_is_one_line_and_leaves_nothing(tmp_path, models):
                    "both name the env")
     one_line_error(invoke("train", "--env", "Pendulum-v1", "--demos", demos / "demos.npz", "--set",
                           "features=relative", "--out", out), "features for suite gymnasium 'relative'")
-    one_line_error(invoke("train", "--env", "Pendulum-v1", "--demos", demos / "demos.npz", "--out", out),
-                   "info flag 'is_success' is not recorded in the demonstration")
     one_line_error(invoke("train", "--env", "Pendulum-v1", "--env-kwargs", "[1]", "--out", out),
                    "--env-kwargs must be a JSON object")
     assert not out.exists()
+
+
+def test_pendulum_from_the_defaults_picks_key_states_without_flags_and_reads_returns(tmp_path):
+    """Demos that record no info flag: semantic=auto takes uvd and says so; an env without success is read by its
+    return; config.json counts the demos the run used; the BC phase reports off a terminal."""
+    demos = tmp_path / "demos"
+    result = invoke("collect", "--env", "Pendulum-v1", "--policy", "envs:pendulum_controller", "--episodes", 3,
+                    "--max-episode-steps", 50, "--out", demos)
+    assert result.exit_code == 0, result.output
+    run = tmp_path / "run"
+    result = invoke("train", "--env", "Pendulum-v1", "--demos", demos / "demos.npz", "--steps", 300,
+                    "--set", "max_episode_steps=50", "--out", run, *TINY)
+    assert result.exit_code == 0, result.output
+    assert "key states: semantic uvd (auto: the demos record no info flag 'is_success'" in result.output
+    assert "BC pretraining: 20/20 steps" in result.output  # CliRunner is no terminal
+    assert "success rate 0%" not in result.output and "(the env reports no success)" in result.output
+    assert json.loads((run / "config.json").read_text())["num_demos"] == 3
+    assert json.loads((run / "keystates.json").read_text())["demos"][0]["semantic_source"]["source"] == "uvd"
+    rows = (run / "evaluations.csv").read_text().split()[1:]
+    assert [row.split(",")[1] for row in rows] == ["", "", ""]  # success unknown, not 0
+    from koi_sb3.plots import learning_curve_data
+
+    curve = learning_curve_data([run])
+    assert {r["metric"] for r in curve} == {"mean_return"} and curve[0]["mean"] < 0
+    result = invoke("plot", run, "--out", tmp_path / "curves.png")
+    assert result.exit_code == 0 and "return -" in result.output, result.output
+    one_line_error(invoke("train", "--env", "Pendulum-v1", "--demos", demos / "demos.npz", "--semantic", "info",
+                          "--out", tmp_path / "info"),
+                   "info flag 'is_success' is not recorded in the demonstration (recorded: none)",
+                   "`--subgoal-keys`", "semantic auto")
+    assert not (tmp_path / "info").exists()

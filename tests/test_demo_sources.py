@@ -38,7 +38,7 @@ def test_a_model_for_other_spaces_is_refused(pendulum_model):
 
 
 def test_a_model_whose_actions_differ_is_refused(tmp_path):
-    wide = gym.wrappers.RescaleAction(gym.make("MountainCarContinuous-v0"), -2.0, 2.0)
+    wide = gym.wrappers.RescaleAction(gym.make("MountainCarContinuous-v0"), np.float32(-2.0), np.float32(2.0))
     DDPG("MlpPolicy", wide, policy_kwargs={"net_arch": [8]}, seed=0).save(tmp_path / "wide.zip")
     with pytest.raises(ValueError, match=r"acts in action space Box\(-2.0, 2.0, \(1,\), float32\), but the env's "
                                          r"is Box\(-1.0, 1.0, \(1,\), float32\)"):

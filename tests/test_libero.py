@@ -186,3 +186,18 @@ def test_processes_writing_the_config_at_once_all_succeed(tmp_path):
         assert [p.exitcode for p in processes] == [0, 0, 0, 0]
         assert yaml.safe_load((folder / "config.yaml").read_text())["benchmark_root"].endswith("libero/libero")
         assert sorted(p.name for p in folder.iterdir()) == ["config.yaml"]  # no temporary file left behind
+
+
+def test_making_libero_envs_prints_nothing_of_robosuite_or_libero():
+    """robosuite's macro-file warning and LIBERO's "[info] using task orders" are held back; envs still work."""
+    import subprocess
+    import sys
+
+    code = ("from koi_sb3.suites.libero import LiberoEnv\n"
+            "for _ in range(2):\n"
+            "    env = LiberoEnv('put_the_bowl_on_the_plate', seed=0, hard_reset=False)\n"
+            "    print('shape', env.reset()[0].shape)\n"
+            "    env.close()\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert result.stdout.splitlines() == ["shape (95,)", "shape (95,)"], result.stdout
+    assert "macro file" not in result.stderr and "[info]" not in result.stderr, result.stderr

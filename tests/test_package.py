@@ -9,3 +9,27 @@ def test_importing_the_reward_layer_does_not_import_sb3():
     code = "import sys, koi_sb3.rewards; print('stable_baselines3' in sys.modules)"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "False"
+
+
+def test_known_third_party_warnings_are_filtered_and_every_skip_says_why():
+    """The tests that meet gymnasium's checker, Meta-World's experts, Minari's collector, POT's fixed-iteration
+    Sinkhorn and SB3's schedules print no warning summary, and each skipped test gives its reason."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).parent.parent
+    selected = ["tests/test_wrapper.py::test_check_env_passes",
+                "tests/test_wrapper.py::test_check_env_passes_on_a_registered_env",
+                "tests/test_demo_sources.py::test_a_minari_dataset_becomes_demos",
+                "tests/test_demo_sources.py::test_a_model_whose_actions_differ_is_refused",
+                "tests/test_rewards.py::test_matches_pot_reference_exactly",
+                "tests/test_metaworld_env.py", "tests/test_precision.py",
+                "koi_sb3/networks.py", "koi_sb3/algorithm.py", "koi_sb3/sweep.py", "koi_sb3/demo_sources.py"]
+    result = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:xdist", "-p", "no:cacheprovider", "-q",
+                             *selected], cwd=root, capture_output=True, text=True, timeout=600, check=False)
+    assert result.returncode == 0, result.stdout[-3000:]
+    assert "warnings summary" not in result.stdout, result.stdout[-3000:]
+    skipped = [line for line in result.stdout.splitlines() if line.startswith("SKIPPED")]
+    assert all("+SKIP" not in line for line in skipped), skipped  # a doctest skipped whole says nothing
+    assert all(line.split(":", 2)[-1].strip() for line in skipped), skipped

@@ -203,3 +203,23 @@ def test_pool_workers_stop_when_the_sweep_process_dies(tmp_path):
     while _running(worker) and time.time() < deadline:
         time.sleep(0.2)
     assert not _running(worker), "the pool's worker outlived the sweep process"
+
+
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_a_sweep_whose_runs_are_all_done_starts_no_worker(tmp_path, monkeypatch, backend):
+    import koi_sb3.sweep as sweep_module
+
+    spec = load_spec(write_spec(tmp_path / "spec.toml", tmp_path / "out", {"seed": [0, 1]}, {"demos": "d.npz"}))
+    runs = spec.runs()
+    for run in runs:  # what a finished run leaves
+        run.run_dir.mkdir(parents=True)
+        (run.run_dir / "final_model.zip").write_bytes(b"done")
+    started = []
+    monkeypatch.setattr(sweep_module, "worker_pool", lambda workers: started.append(workers))
+    monkeypatch.setattr(sweep_module, "_run_on_pool", lambda *args: started.append("pool"))
+    monkeypatch.setattr(sweep_module, "_run_on_ray", lambda *args: started.append("ray"))
+    outcomes = run_sweep(runs, backend=backend, workers=2)
+    assert started == [] and [o.status for o in outcomes] == ["skipped", "skipped"]
+    runs[1].run_dir.joinpath("final_model.zip").unlink()  # one left to do: the same calls start a worker
+    run_sweep(runs, backend=backend, workers=2)
+    assert started == ["ray" if backend == "ray" else "pool"]

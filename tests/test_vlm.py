@@ -166,3 +166,25 @@ def test_cli_vlm_without_model_fails_fast(tmp_path):
     assert result.exit_code == 2 and "needs a model: set `--model`" in result.output
     result = CliRunner().invoke(app, ["train", "--semantic", "vlm", "--dry-run"])
     assert result.exit_code == 2 and "needs a model" in result.output
+
+
+def test_cli_keystates_with_a_vlm_on_loopback(tmp_path, monkeypatch):
+    from koi_sb3_cli.main import app
+
+    from koi_sb3.demos import save_demos
+
+    monkeypatch.setenv("HOME", str(tmp_path))  # the request cache goes to ~/.cache/koi-sb3/vlm
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-secret-test-key")
+    frames = np.zeros((41, 16, 16, 3), dtype=np.uint8)
+    frames[:, :, :, 0] = np.arange(41, dtype=np.uint8)[:, None, None] * 5
+    save_demos(tmp_path / "d.npz", [Demonstration(np.zeros((41, 3)), np.zeros((40, 1)), frames=frames)])
+    server = ScriptedServer([reply({"subgoals": SUBGOALS}), reply({"frames": [1, 3]})])
+    try:
+        result = CliRunner().invoke(app, ["keystates", str(tmp_path / "d.npz"), "--env", "Pendulum-v1",
+                                          "--semantic", "vlm", "--model", "test-model", "--base-url", server.url])
+    finally:
+        server.close()
+    assert result.exit_code == 0, result.output
+    assert [request["model"] for request in server.requests] == ["test-model", "test-model"]
+    saved = json.loads((tmp_path / "d.keystates.json").read_text())["demos"][0]
+    assert saved["semantic"] == [10, 30] and saved["semantic_source"]["model"] == "test-model"

@@ -118,8 +118,11 @@ class InfoFlagSemantic:
         indices = []
         for flag in self.flags:
             if flag not in demo.infos:
+                recorded = ", ".join(sorted(demo.infos)) or "none"
                 raise ValueError(
-                    f"info flag {flag!r} is not recorded in the demonstration; recorded: {sorted(demo.infos)}"
+                    f"info flag {flag!r} is not recorded in the demonstration (recorded: {recorded}): name flags it "
+                    "records in `semantic_flags`, or choose semantic auto (uvd where there are no flags), uvd, "
+                    "uniform or manual"
                 )
             true_steps = np.flatnonzero(np.asarray(demo.infos[flag]) > 0)
             if true_steps.size == 0:

@@ -20,6 +20,9 @@ LIBERO's loaders read them; ``--check`` exits 0 when LIBERO builds an env.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import os
 import sys
 from dataclasses import replace
@@ -88,12 +91,19 @@ def import_libero() -> Any:
     _write_config()
     if not (_package_folder() / "assets").is_dir():
         raise RuntimeError(f"LIBERO's assets are missing from {_package_folder() / 'assets'}: {INSTALL_HELP}")
+    # robosuite's first import warns, three lines, that it has no private macro file; its defaults are what
+    # LIBERO needs, so the warning is held back for the import (later warnings still show).
+    robosuite_log = logging.getLogger("robosuite_logs")
+    level = robosuite_log.level
+    robosuite_log.setLevel(logging.ERROR)
     try:
         import libero.libero
         import libero.libero.benchmark
         import libero.libero.envs.env_wrapper
     except ImportError as error:
         raise RuntimeError(f"LIBERO does not import ({error}): {INSTALL_HELP}") from error
+    finally:
+        robosuite_log.setLevel(level)
     return libero.libero
 
 
@@ -135,7 +145,8 @@ class LiberoEnv(gym.Env[np.ndarray, np.ndarray]):
         libero = import_libero()
         import torch
 
-        suite = libero.benchmark.get_benchmark_dict()["libero_goal"]()
+        with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints "[info] using task orders" every time
+            suite = libero.benchmark.get_benchmark_dict()["libero_goal"]()
         index = [suite.get_task(i).name for i in range(suite.n_tasks)].index(task)
         spec = suite.get_task(index)
         bddl = Path(libero.get_libero_path("bddl_files")) / spec.problem_folder / spec.bddl_file
