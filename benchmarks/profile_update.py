@@ -84,8 +84,8 @@ def build(learner: str, width: int, precision: str) -> tuple[Any, Any, Any]:
     assert demo is not None
     env = KOIRewardWrapper(make_metaworld_env("drawer-open-v3", task_variation=None, action_repeat=2), [demo],
                            featurizer=RelativeMetaWorldFeatures.fit([demo.observations]))
-    model = KOIDDPG("MlpPolicy", env, demos=[demo], learning_starts=1000, batch_size=256, seed=0,
-                    precision=precision, policy_kwargs={"net_arch": [width, width]})  # type: ignore[arg-type]
+    model = KOIDDPG("MlpPolicy", env, demos=[demo], learner="paper", learning_starts=1000, batch_size=256, seed=0,
+                    precision=precision, net_arch=(width, width))
     model.pretrain_bc(steps=10)
     model.learn(1200)  # fills the buffer past learning_starts
     return model, env, env
@@ -99,8 +99,8 @@ def build_train_learner(width: int, precision: str) -> tuple[Any, Any, Any]:
     from koi_sb3.pipeline import build_model, build_reward_env, collect_demos, key_states_for, learner_env
 
     # learning_starts only decides when updates begin: 1,000 fill the buffer sooner than the preset's 6,000.
-    config = TrainConfig(task="drawer-open-v3", net_arch=(width, width), precision=precision,  # type: ignore[arg-type]
-                         learning_starts=1000, seed=0)
+    config = TrainConfig(task="drawer-open-v3", seed=0,
+                         learner_kwargs={"net_arch": (width, width), "precision": precision, "learning_starts": 1000})
     with tempfile.TemporaryDirectory() as folder:
         demos = collect_demos(config, Path(folder) / "demos.npz")
     key_states = key_states_for(config, demos)

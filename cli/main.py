@@ -26,7 +26,8 @@ from rich.markup import escape
 from rich.table import Table
 
 from koi_sb3 import config as config_module
-from koi_sb3.config import METHODS, PROTOCOLS, TrainConfig, checked_field_value, config_for_protocol
+from koi_sb3.config import METHODS, PROTOCOLS, TrainConfig, checked_field_value, config_for_protocol, with_settings
+from koi_sb3.learners import LEARNER_SETTINGS
 
 # Known third-party warnings that say nothing about a user's run: gymnasium's passive checker on
 # Meta-World's observation bounds (its boxes are loose, by design), and Meta-World's experts on
@@ -66,7 +67,7 @@ def field_help() -> dict[str, str]:
     return docs
 
 
-HELP = field_help()
+HELP = {**{name: text[0].upper() + text[1:] + "." for name, text in LEARNER_SETTINGS.items()}, **field_help()}
 
 
 # Config fields that have an option of their own; any other field is set with --set FIELD=VALUE.
@@ -74,7 +75,7 @@ FIELD_OPTIONS = {
     "demos": "--demos", "vlm_model": "--model", "vlm_base_url": "--base-url", "semantic_flags": "--subgoal-keys",
     "semantic_indices": "--indices", "env_kwargs": "--env-kwargs", "success_key": "--success-key",
     "bc_steps": "--bc-steps", "bc_weight_mode": "--bc-weight-mode", "eval_every": "--eval-every",
-    "eval_episodes": "--eval-episodes", "steps": "--steps",
+    "eval_episodes": "--eval-episodes", "steps": "--steps", "learner": "--learner",
     "api_key": "--api-key",  # not a config field: used, never saved
     "overwrite": "--overwrite", "resume": "--resume", "keep_replay_buffer": "--keep-buffer",  # `train`'s
 }
@@ -87,7 +88,7 @@ def as_cli_message(message: str) -> str:
         >>> as_cli_message("semantic=vlm needs `vlm_model`; set `max_episode_steps`")
         'semantic=vlm needs `--model`; set `--set max_episode_steps=...`'
     """
-    names = {f.name for f in fields(TrainConfig)} | set(FIELD_OPTIONS)
+    names = {f.name for f in fields(TrainConfig)} | set(FIELD_OPTIONS) | set(LEARNER_SETTINGS)
 
     def option(match: re.Match[str]) -> str:
         name = match.group(1)
@@ -140,10 +141,10 @@ def parse_subgoals(text: str | None) -> tuple[str, ...]:
 
 
 def parse_setting(text: str) -> tuple[str, Any]:
-    """``KEY=VALUE`` for any TrainConfig field; VALUE is JSON when it parses, else a string."""
+    """``KEY=VALUE`` for any TrainConfig field or learner setting; VALUE is JSON when it parses, else a string."""
     key, sep, raw = text.partition("=")
     if not sep:
-        known = {f.name for f in fields(TrainConfig)}
+        known = ({f.name for f in fields(TrainConfig)} | set(LEARNER_SETTINGS)) - {"learner_kwargs"}
         raise ValueError(f"--set takes KEY=VALUE with KEY one of: {', '.join(sorted(known))}; got {text!r}")
     try:
         value = json.loads(raw)
@@ -473,6 +474,7 @@ def train(
     = None,
     paper_network: Annotated[bool, typer.Option(help="Use the paper's 1024-unit layers (about 5x slower).")]
     = False,
+    learner: Annotated[str, typer.Option(help=HELP["learner"])] = "koi",
     obs: Annotated[str, typer.Option(help="state | pixels (the paper's 84x84 frames, a stack of 3, DrQ-v2 encoder, "
                                      "OT on the learner's features) | pixels+state (a Dict of both). Pixel runs "
                                      "need demos with frames (`koi-sb3 collect` records them).")] = "state",
@@ -504,12 +506,13 @@ def train(
         steps=20_000 if steps is None else steps, seed=seed, demos=str(demos) if demos else None,
         semantic=semantic, semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags),
         motion=motion, marginal=marginal, vlm_model=model, vlm_base_url=base_url,
-        vlm_subgoals=parse_subgoals(subgoals), net_arch=(1024, 1024) if paper_network else (256, 256), obs=obs,
-        **{key: value for key, value in given.items() if value is not None}, keep_replay_buffer=keep_buffer,
+        vlm_subgoals=parse_subgoals(subgoals), obs=obs, learner=learner, keep_replay_buffer=keep_buffer,
+        **({"net_arch": (1024, 1024)} if paper_network else {}),
+        **{key: value for key, value in given.items() if value is not None},
     )
     overrides = dict(parse_setting(s) for s in setting or [])
     if overrides:
-        config = replace(config, **overrides)
+        config = with_settings(config, **overrides)
     run_dir = out or Path("runs") / path_part(config.task) / config.method / f"seed{config.seed}"
     if resume and overwrite:
         raise ValueError("--resume continues the run in --out and --overwrite starts it afresh: give one")
@@ -529,9 +532,10 @@ def train(
         console.print_json(resolved_config_json(config, out=str(run_dir), resolved_semantic=semantic_source,
                                                 resolved_motion=motion_source))
         return
-    if config.method != "bc" and not resume and config.steps <= config.learning_starts:
+    learning_starts = config.resolved_learner()["learning_starts"]
+    if config.method != "bc" and not resume and config.steps <= learning_starts:
         errors.print(f"[yellow]warning:[/yellow] --steps {config.steps} is not above learning_starts "
-                     f"{config.learning_starts}: the run makes no update (lower it with --set learning_starts=N)")
+                     f"{learning_starts}: the run makes no update (lower it with --set learning_starts=N)")
     display = TrainingProgress(console)
     try:
         result = run_training(config, run_dir, resume=resume, overwrite=overwrite, progress=display,

@@ -88,10 +88,6 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             calls :meth:`write_episode_rewards`.
         success_bonus: added to every step of an episode whose final info has
             ``is_success`` (LIBERO's +5 in the paper).
-        scale_episodes, scale_target: with wrapper rewards and ``scale_episodes`` k > 1, the run's
-            scale is ``scale_target / median |OT sum|`` of its first k episodes, and those
-            episodes' rewards are rewritten at it as each arrives (1: the first episode's scale,
-            the public code's rule). Updates should wait for the k episodes (``learning_starts``).
 
     Besides SB3's ``sample``, :meth:`sample_slots` and :meth:`samples_at` split sampling in
     two, so that a learner can look up per-slot values with :meth:`cached_actions`.
@@ -110,8 +106,6 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         gamma: float = 0.99,
         info_key: str | None = REWARD_INFO_KEY,
         success_bonus: float = 0.0,
-        scale_episodes: int = 1,
-        scale_target: float = 10.0,
     ) -> None:
         if optimize_memory_usage:
             raise ValueError("EpisodeRewardReplayBuffer does not support optimize_memory_usage=True")
@@ -119,29 +113,21 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             raise ValueError(f"`n_steps` must be >= 1, got {n_steps}")
         super().__init__(buffer_size, observation_space, action_space, device, n_envs,
                          handle_timeout_termination=handle_timeout_termination)
-        self._init_episode_bookkeeping(n_steps, gamma, info_key, success_bonus, scale_episodes, scale_target)
+        self._init_episode_bookkeeping(n_steps, gamma, info_key, success_bonus)
 
     def _init_episode_bookkeeping(self, n_steps: int, gamma: float, info_key: str | None,
-                                  success_bonus: float, scale_episodes: int = 1, scale_target: float = 10.0) -> None:
-        if scale_episodes < 1:
-            raise ValueError(f"`scale_episodes` must be >= 1, got {scale_episodes}")
-        if scale_target <= 0:
-            raise ValueError(f"`scale_target` must be > 0, got {scale_target}")
+                                  success_bonus: float) -> None:
         self.n_steps = n_steps
         self.gamma = gamma
         self.info_key = info_key
         self.success_bonus = success_bonus
         self.ready = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
-        # Each transition's discounted return to its episode's end (Cal-QL's reference value).
+        # Each transition's discounted return to its episode's end (the critic diagnostics' reference).
         self.returns_to_go = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
         self._open_rows: list[list[int]] = [[] for _ in range(self.n_envs)]
         self._finished: list[FinishedEpisode] = []
         self._recent: deque[FinishedEpisode] = deque(maxlen=20)  # rewarded episodes, for diagnostics
-        self.reward_scale: float | None = None  # the run's OT reward scale, from the first finished episode(s)
-        self.scale_episodes, self.scale_target = scale_episodes, scale_target
-        # The first scale_episodes episodes: (episode, raw rewards, rows added when it ended), to rewrite them.
-        self._scale_sample: list[tuple[FinishedEpisode, np.ndarray, int]] = []
-        self._rows_added = 0
+        self.reward_scale: float | None = None  # the run's OT reward scale, from the first finished episode
         self._cached_actions: np.ndarray | None = None  # (buffer_size, n_envs, action_dim), made on first use
         self._cache_valid = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
 
@@ -157,8 +143,6 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             self.reward_scale = None
         if "returns_to_go" not in state:
             self.returns_to_go = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
-        if "scale_episodes" not in state:
-            self.scale_episodes, self.scale_target, self._scale_sample, self._rows_added = 1, 10.0, [], 0
 
     @property
     def num_ready(self) -> int:
@@ -182,7 +166,6 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
                     "its first steps would be overwritten before its rewards arrive; raise `buffer_size`"
                 )
         self._write(obs, next_obs, action, reward, done, infos)
-        self._rows_added += 1
         self.ready[row] = False
         self._cache_valid[row] = False
         for env_index in range(self.n_envs):
@@ -217,7 +200,6 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             )
         payload: EpisodeRewards = info[self.info_key]
         rewards = np.asarray(payload["rewards"])
-        raw = None
         if "raw_rewards" in payload and "scale" in payload:
             # One scale per run: the first episode's, whichever env ran it (each env's wrapper would
             # otherwise fix its own from its own first episode).
@@ -231,26 +213,9 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
             # episode's first row starts from SB3's stale last observation. Both stay unsampleable.
             episode = replace(episode, rows=episode.rows[len(episode.rows) - len(rewards) + 1:])
             rewards = rewards[1:]
-            raw = None if raw is None else raw[1:]
         if not len(episode.rows):
             return
-        if raw is not None and 1 < self.scale_episodes and len(self._scale_sample) < self.scale_episodes:
-            self._scale_from_sample(episode, raw)
-        else:
-            self.write_episode_rewards(episode, rewards)
-
-    def _scale_from_sample(self, episode: FinishedEpisode, raw_rewards: np.ndarray) -> None:
-        """One of the first ``scale_episodes`` episodes: the scale becomes ``scale_target / median |OT sum|``
-        of those so far, and each of them still stored is written at it."""
-        self._scale_sample.append((episode, raw_rewards, self._rows_added))
-        median = float(np.median([abs(raw.sum()) for _, raw, _ in self._scale_sample]))
-        self.reward_scale = self.scale_target / median if median > 0 else 1.0
-        for past, raw, rows_added in self._scale_sample:
-            # Rows added before the newest buffer_size are overwritten: rewrite the ones still stored.
-            overwritten = min(len(past.rows), max(0, self._rows_added - rows_added + len(past.rows) - self.buffer_size))
-            if overwritten < len(past.rows):
-                self._store_rewards(replace(past, rows=past.rows[overwritten:]), raw * self.reward_scale)
-        self._recent.append(episode)
+        self.write_episode_rewards(episode, rewards)
 
     def pop_finished_episodes(self) -> list[FinishedEpisode]:
         """Episodes that ended since the last call and wait for rewards (``info_key=None`` only)."""

@@ -18,16 +18,17 @@ from typing import Any, Literal, get_args
 
 __all__ = [
     "BC_LOSS_FORMS", "BC_WEIGHT_MODES", "DEMO_LENGTHS", "FEATURES", "MARGINAL_PRESETS", "MOTION_SOURCES", "NETWORKS",
-    "OBSERVATION_MODES", "PIXEL_REWARD_FEATURES", "POLICY_INPUTS", "PRECISIONS", "SEMANTIC_SOURCES", "BCLossForm",
-    "BCWeightMode", "DemoLength", "Features", "MarginalPreset", "MotionSource", "NetShape", "ObservationMode",
-    "PixelRewardFeatures", "PolicyInputs", "Precision", "SemanticSourceName", "check_choice",
+    "OBSERVATION_MODES", "PIXEL_REWARD_FEATURES", "POLICY_INPUTS", "PRECISIONS", "PROPOSAL_MODES", "SEMANTIC_SOURCES",
+    "BCLossForm", "BCWeightMode", "DemoLength", "Features", "MarginalPreset", "MotionSource", "NetShape",
+    "ObservationMode", "PixelRewardFeatures", "PolicyInputs", "Precision", "ProposalMode", "SemanticSourceName",
+    "check_choice",
 ]
 
 BCWeightMode = Literal["qfilter", "constant", "linear", "off"]
 BCLossForm = Literal["gaussian-nll", "norm"]
 Precision = Literal["fp32", "bf16", "auto"]
 MotionSource = Literal["flow", "uniform", "state", "none"]
-MarginalPreset = Literal["public-code", "paper", "held-goal"]
+MarginalPreset = Literal["public-code", "paper"]
 SemanticSourceName = Literal["auto", "info", "manual", "uniform", "uvd", "vlm"]
 Features = Literal["relative", "standardized", "raw"]
 ObservationMode = Literal["state", "pixels", "pixels+state"]
@@ -35,9 +36,7 @@ PolicyInputs = Literal["auto", "observation", "relative"]
 DemoLength = Literal["auto", "full", "cut"]
 PixelRewardFeatures = Literal["target-encoder", "random-encoder", "raw"]
 NetShape = Literal["sb3", "public-code"]
-ConservativeForm = Literal["cql", "cal-ql"]
-MarginFloor = Literal["none", "bc-gap"]
-MarginProbes = Literal["ibrl", "pure"]
+ProposalMode = Literal["off", "ibrl", "calibrated", "calibrated-mixed"]
 
 BC_WEIGHT_MODES: tuple[BCWeightMode, ...] = get_args(BCWeightMode)
 BC_LOSS_FORMS: tuple[BCLossForm, ...] = get_args(BCLossForm)
@@ -50,9 +49,7 @@ OBSERVATION_MODES: tuple[ObservationMode, ...] = get_args(ObservationMode)
 POLICY_INPUTS: tuple[PolicyInputs, ...] = get_args(PolicyInputs)
 DEMO_LENGTHS: tuple[DemoLength, ...] = get_args(DemoLength)
 NETWORKS: tuple[NetShape, ...] = get_args(NetShape)
-CONSERVATIVE_FORMS: tuple[ConservativeForm, ...] = get_args(ConservativeForm)
-MARGIN_FLOORS: tuple[MarginFloor, ...] = get_args(MarginFloor)
-MARGIN_PROBES: tuple[MarginProbes, ...] = get_args(MarginProbes)
+PROPOSAL_MODES: tuple[ProposalMode, ...] = get_args(ProposalMode)
 PIXEL_REWARD_FEATURES: tuple[PixelRewardFeatures, ...] = get_args(PixelRewardFeatures)
 
 

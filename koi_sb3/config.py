@@ -10,49 +10,40 @@ Example:
 
 from __future__ import annotations
 
+import difflib
 import json
 import types
 import typing
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Literal
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
 
 from koi_sb3.choices import (
-    BC_LOSS_FORMS,
-    BC_WEIGHT_MODES,
-    CONSERVATIVE_FORMS,
     DEMO_LENGTHS,
     FEATURES,
-    MARGIN_FLOORS,
-    MARGIN_PROBES,
     MARGINAL_PRESETS,
     MOTION_SOURCES,
-    NETWORKS,
     OBSERVATION_MODES,
     PIXEL_REWARD_FEATURES,
     POLICY_INPUTS,
-    PRECISIONS,
     SEMANTIC_SOURCES,
-    BCLossForm,
-    BCWeightMode,
-    ConservativeForm,
     DemoLength,
     Features,
     MarginalPreset,
-    MarginFloor,
-    MarginProbes,
     MotionSource,
-    NetShape,
     ObservationMode,
     PixelRewardFeatures,
     PolicyInputs,
-    Precision,
     SemanticSourceName,
     check_choice,
 )
+from koi_sb3.learners import LEARNER_SETTINGS, learner_settings
 
-__all__ = ["METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TrainConfig", "checked_field_value",
-           "config_for_protocol", "config_from_json"]
+__all__ = ["CONFIG_FORMAT", "METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TrainConfig", "checked_field_value",
+           "config_for_protocol", "config_from_json", "migrate_config", "split_learner_settings", "with_settings"]
+
+CONFIG_FORMAT = 2
+"""The version of config.json's layout (``format``); :func:`config_from_json` migrates format 1."""
 
 # Method -> (semantic source, motion source). "task" means the configured semantic source.
 METHODS: dict[str, tuple[str | None, MotionSource]] = {
@@ -64,38 +55,36 @@ METHODS: dict[str, tuple[str | None, MotionSource]] = {
     "koi-no-both": ("uniform", "none"),
 }
 
-# Evaluation protocols. "paper": the public KOI code's Meta-World setting (a random task
-# variation at every reset, action repeat 2, 6,000 seed steps, 50 evaluation episodes every
-# 10,000 frames, BC trained for the paper's 50,000 steps). "fixed-variation": train and
-# evaluate on the demo's own variation with no action repeat (this project's first setting:
-# one deterministic evaluation episode is all there is to see). "native": any other suite's env
-# as it comes (its own episode limit, no action repeat), z-scored OT features, 10 evaluation episodes.
-# Meta-World's "paper" protocol also takes the learner's defaults of session 11 (relative policy inputs,
-# full-length demos, the calibrated proposal margin) and, through "auto", RLPD's critic pieces of session 13 for
-# state observations; "fixed-variation" keeps the settings it was measured with.
-# "libero": the paper's LIBERO setting (a random one of the task's 50 initial states at every reset, 200-step
-# cap, no action repeat or frame stack, 128x128 images, 5 demos, exploration std 0.05, +5 reward per step of a
-# successful episode).
+# Env protocols: where episodes start, how long they run, how the run is evaluated, what the demos and
+# the OT reward compare. The learner is not part of a protocol (it is `learner`, the same on every env).
+# "paper": the public KOI code's Meta-World setting (a random task variation at every reset, action repeat
+# 2, 50 evaluation episodes every 10,000 frames, BC trained for the paper's 50,000 steps).
+# "fixed-variation": train and evaluate on the demo's own variation with no action repeat, the demo cut
+# after its success, the learner seeing the 39 values. "native": any other suite's env as it comes (its
+# own episode limit, no action repeat), z-scored OT features, 10 evaluation episodes. "libero": the paper's
+# LIBERO setting (a random one of the task's 50 initial states at every reset, 200-step cap, 128x128
+# images, 5 demos, +5 reward per step of a successful episode).
 PROTOCOLS: dict[str, dict[str, Any]] = {
-    "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "learning_starts": 6000,
-              "bc_steps": 50_000, "eval_every": 5000, "eval_episodes": 50, "bc_weight_mode": "qfilter"},
-    "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "learning_starts": 1000,
-                        "bc_steps": 2000, "eval_every": 2000, "eval_episodes": 1, "bc_weight_mode": "linear",
-                        "policy_inputs": "observation", "demo_length": "cut", "proposal_margin": 0.0,
-                        "critic_layer_norm": False, "demo_batch_fraction": 0.0},
-    "native": {"task_variation": None, "action_repeat": 1, "max_episode_steps": None, "learning_starts": 1000,
-               "bc_steps": 10_000, "eval_every": 5000, "eval_episodes": 10, "bc_weight_mode": "qfilter",
-               "features": "standardized", "proposal_margin": 0.0},
-    "libero": {"task_variation": None, "action_repeat": 1, "max_episode_steps": 200, "learning_starts": 6000,
-               "bc_steps": 50_000, "eval_every": 10_000, "eval_episodes": 50, "bc_weight_mode": "qfilter",
-               "features": "standardized", "num_demos": 5, "exploration_std": 0.05, "success_bonus": 5.0,
-               "frame_stack": 1, "image_size": 128, "proposal_margin": 0.0},
+    "paper": {"task_variation": None, "action_repeat": 2, "max_episode_steps": 150, "bc_steps": 50_000,
+              "eval_every": 5000, "eval_episodes": 50},
+    "fixed-variation": {"task_variation": 0, "action_repeat": 1, "max_episode_steps": 150, "bc_steps": 2000,
+                        "eval_every": 2000, "eval_episodes": 1, "policy_inputs": "observation", "demo_length": "cut"},
+    "native": {"task_variation": None, "action_repeat": 1, "max_episode_steps": None, "bc_steps": 10_000,
+               "eval_every": 5000, "eval_episodes": 10, "features": "standardized"},
+    "libero": {"task_variation": None, "action_repeat": 1, "max_episode_steps": 200, "bc_steps": 50_000,
+               "eval_every": 10_000, "eval_episodes": 50, "features": "standardized", "num_demos": 5,
+               "success_bonus": 5.0, "frame_stack": 1, "image_size": 128},
 }
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything `koi-sb3 train` needs; saved as config.json in the run directory."""
+    """Everything `koi-sb3 train` needs; saved as config.json in the run directory.
+
+    The env and its protocol, the demos, the key states and the OT reward are fields; the learner is
+    ``learner`` (a preset of :mod:`koi_sb3.learners`) with ``learner_kwargs`` on top, resolved by the
+    same function :class:`koi_sb3.KOIDDPG` uses (:meth:`resolved_learner`).
+    """
 
     suite: str = "metaworld"
     """Where the env comes from: metaworld | gymnasium (any registered id or module:Attr entry point) | a suite
@@ -113,9 +102,8 @@ class TrainConfig:
     policy_inputs: PolicyInputs = "auto"
     """What the actor and critic see of a state observation: observation (the env's vector as it is) | relative
     (Meta-World: hand minus object, object minus goal, the gripper and the object's orientation, 11 values that do
-    not move with the task variation: koi_sb3.features.relative_state) | auto (the suite's choice: relative for
-    Meta-World state runs, observation elsewhere). The OT reward and the key states still come from the full
-    observation."""
+    not move with the task variation: koi_sb3.features.relative_state) | auto (relative for Meta-World state runs,
+    observation elsewhere). The OT reward and the key states still come from the full observation."""
     frame_stack: int = 3
     """Frames per pixel observation (the paper's 3)."""
     image_size: int = 84
@@ -125,10 +113,13 @@ class TrainConfig:
     trunk, refreshed every reward_refresh_steps: the public code) | random-encoder (fixed random weights) | raw."""
     reward_refresh_steps: int = 10_000
     """Env steps between refreshes of the target-encoder reward features (the public code's 10,000)."""
-    augmentation_pad: int = 4
-    """DrQ's random shift of pixel batches, in pixels (0 turns it off)."""
     method: str = "koi"
     """koi | rot (uniform marginal) | bc (no fine-tuning) | koi-no-mcm | koi-no-sdm | koi-no-both."""
+    learner: str = "koi"
+    """The learner preset: koi (the measured default: BC proposals with a calibrated margin, RLPD's critic pieces)
+    | paper (the public KOI/ROT code's learner); see koi_sb3.learners."""
+    learner_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Learner settings over the preset (`--set bc_alpha=0.05` goes here): any of koi_sb3.learners.LEARNER_SETTINGS."""
     steps: int = 20_000
     """Online env steps of fine-tuning."""
     seed: int = 0
@@ -136,8 +127,8 @@ class TrainConfig:
     task_seed: int = 0
     """Seed of the Meta-World task variations (object and goal positions)."""
     protocol: str = "paper"
-    """The preset the run's protocol fields came from: paper | fixed-variation (Meta-World) | native (see
-    PROTOCOLS)."""
+    """The preset the run's protocol fields came from: paper | fixed-variation (Meta-World) | native | libero
+    (see PROTOCOLS)."""
     task_variation: int | None = None
     """Variation to train and evaluate on (the demo's is 0); None samples one at every reset (the paper)."""
     action_repeat: int = 2
@@ -153,8 +144,7 @@ class TrainConfig:
     """Recorded expert demos: cut (Meta-World: 10 steps after the first success) | full (Meta-World: the whole
     training episode, max_episode_steps, where the expert is still successful at its end, as the public code's; where
     it has drifted off its success by then, as door-open's expert does, the expert held still from 5 steps after its
-    first success to the end) | auto (the suite's choice: full for
-    Meta-World, the suite's own recording elsewhere)."""
+    first success to the end) | auto (the suite's choice: full for Meta-World, the suite's own recording elsewhere)."""
     semantic: SemanticSourceName = "auto"
     """Semantic key-state source for koi / koi-no-mcm: auto | info | manual | uniform | uvd | vlm. auto: info where
     every demo records the suite's subgoal flags and each turns true (Meta-World, LIBERO, an env that reports
@@ -177,121 +167,18 @@ class TrainConfig:
     motion: MotionSource | None = None
     """Override of the method's motion source: flow | uniform | state | none."""
     marginal: MarginalPreset = "public-code"
-    """Marginal preset: public-code (variances, uniform floor), paper (std devs, no floor) or held-goal (public-code
-    with the goal's amplitude spread over the held goal; not the paper's, see koi_sb3.keystates.marginal)."""
+    """Marginal preset: public-code (variances, uniform floor) | paper (std devs, no floor)."""
     features: Features = "relative"
     """OT features: relative (Meta-World positions relative to the object and goal, z-scored on the demos: see
-    koi_sb3.features.RelativeMetaWorldFeatures) | standardized (the 39 values z-scored) | raw observations."""
+    koi_sb3.features.RelativeMetaWorldFeatures) | standardized (the observations z-scored) | raw observations."""
     feature_min_std: float = 0.05
     """Floor of the standardiser's per-dimension std (observation units)."""
     reward_target: float = 10.0
-    """The first episode's rewards are scaled to sum to -reward_target."""
-    reward_scale_episodes: int = 1
-    """With k > 1 the scale makes the median of the first k episodes' OT sums -reward_target, in place of the first
-    episode's alone (the public code's rule, 1); k episodes must fit in learning_starts. Not in the public code."""
-    bc_steps: int = 50_000
-    """Behaviour-cloning gradient steps before fine-tuning (the paper's 50,000)."""
-    bc_batch_size: int = 256
-    """Batch size of BC pretraining."""
-    bc_learning_rate: float = 1e-4
-    """Learning rate of BC pretraining."""
-    bc_weight_mode: BCWeightMode = "qfilter"
-    """lam of the BC regulariser: qfilter (the paper, public code) | linear (linear(1, 0.1, 20000)) | constant | off."""
-    bc_alpha: float = 0.03
-    """Weight alpha of the BC regulariser."""
-    net: NetShape = "sb3"
-    """Network shape: sb3 (plain MLP) | public-code (Linear-LayerNorm-Tanh trunk to 50 features first)."""
-    net_arch: tuple[int, ...] = (256, 256)
-    """Hidden layers of actor and critics (the paper: 1024, 1024)."""
-    n_critics: int = 2
-    """Q heads; the target takes their min (the public code: 2)."""
-    learning_rate: float = 1e-4
-    """Adam learning rate of actor and critics."""
-    buffer_size: int = 150_000
-    """Replay buffer size."""
-    batch_size: int = 256
-    """Mini-batch size."""
-    learning_starts: int = 6000
-    """Env steps before the first update (the public code's 6,000; the policy acts from the start)."""
-    train_freq: int = 2
-    """One update every this many env steps."""
-    n_steps: int = 3
-    """n-step returns."""
-    gamma: float = 0.99
-    """Discount."""
-    tau: float = 0.01
-    """Soft-update rate of the targets."""
-    exploration_std: float = 0.1
-    """Std of the Gaussian exploration noise."""
+    """The first episode's rewards are scaled to sum to -reward_target (the public code's rule)."""
     success_bonus: float = 0.0
     """Added to every step's reward of an episode that ends in success (the paper's LIBERO setting: 5)."""
-    target_policy_noise: float = 0.1
-    """Std of the noise on the critic target's next action (target-policy smoothing; 0 turns it off)."""
-    target_noise_clip: float = 0.3
-    """Clip of that noise (the public code's 0.3)."""
-    diagnostics_every: int = 5000
-    """Env steps between the diag/* records (critic against returns; 0 turns them off)."""
-    critic_layer_norm: bool | Literal["auto"] = "auto"
-    """LayerNorm after every hidden layer of the Q heads (RLPD; not in the public code): true | false | auto (the
-    suite's choice: on for Meta-World state runs since session 13, docs/benchmarks.md; off elsewhere)."""
-    demo_batch_fraction: float | Literal["auto"] = "auto"
-    """Share of each update's batch taken from the demo's own transitions (RLPD; the public code: 0), in [0, 1) |
-    auto (the suite's choice: 0.5 for Meta-World state runs since session 13; 0 elsewhere, and always for pixels,
-    whose learned reward has no demo rewards to mix in)."""
-    bc_on_replay: bool = False
-    """Also pull the actor toward the frozen BC policy on replay states, weighted by lam (not in the public code)."""
-    bc_proposals: bool = True
-    """Act, evaluate and bootstrap with whichever of pi(s) and the frozen BC policy's action the critic rates
-    higher (IBRL; not in the public code: docs/benchmarks.md has the measured reason)."""
-    proposal_margin: float | Literal["calibrated"] = "calibrated"
-    """How far Q(s, pi(s)) must exceed Q(s, pi_bc(s)) before the actor's proposal acts (bc_proposals): a number
-    (0: IBRL's rule), or calibrated (the critic's measured excess overestimation of the actor's executed choices
-    over BC's, on the last proposal_margin_episodes episodes; not in IBRL or the public code; the Meta-World
-    default since session 11, 0 in the other presets, where it was not measured)."""
-    proposal_margin_episodes: int = 20
-    """Episodes in the calibrated margin's window (1-20)."""
-    margin_floor: MarginFloor = "none"
-    """none | bc-gap: the calibrated margin at least the critic's mean overrating of BC's own executed steps
-    (its measured error on the actions it has seen the outcome of; not in IBRL or the public code)."""
-    margin_probe_every: int = 4
-    """With the calibrated margin, every k-th training episode is a probe, played as margin_probes says, so the
-    actor's choices keep being measured while the margin would shut them out (0: never)."""
-    margin_probes: MarginProbes | Literal["auto"] = "auto"
-    """ibrl | pure | auto: the margin's probe episodes act with IBRL's rule and the margin is measured on every
-    episode (ibrl), or each probe is played by one proposal alone, the actor's and BC's in turn, and the margin is
-    measured on the probes alone (pure; not in IBRL or the public code); auto: pure for state observations with
-    the calibrated margin (the Meta-World default since session 26, docs/benchmarks.md), ibrl otherwise."""
-    gradient_steps: int = 1
-    """Updates per train_freq env steps (RLPD raises it; the public code: 1)."""
-    critic_warmup_steps: int = 0
-    """Env steps after learning_starts with critic-only updates (not in the paper)."""
-    conservative_weight: float = 0.0
-    """CQL-style term w * (Q(s, pi(s)) - Q(s, a)) in the critic loss: Q down at the actor's own actions, up at the
-    actions taken (not in the public code; docs/benchmarks.md)."""
-    noiseless_episode_every: int = 0
-    """Every k-th training episode without exploration noise: the replay data then holds what the evaluated policy
-    does (not in the public code; 0 turns it off)."""
-    return_gate: int = 0
-    """Window of noiseless episodes of the proposals policy whose mean OT return must beat BC's (the noiseless
-    episodes before learning_starts), beyond noise, before the actor's proposals act and are evaluated; BC acts
-    until then (needs bc_proposals and noiseless_episode_every; not in the public code; 0 turns it off)."""
-    return_gate_z: float = 1.0
-    """How many standard errors of the difference of the two mean returns the probes must beat BC's by."""
-    conservative_form: ConservativeForm = "cql"
-    """cql | cal-ql (the term's Q(s, pi(s)) floored at the data's Monte-Carlo return from s, so the values stay on
-    the returns' scale)."""
-    bc_loss_form: BCLossForm = "gaussian-nll"
-    """BC term: gaussian-nll (public code) or norm (the paper's ||a_d - pi(s_d)||)."""
-    precision: Precision = "fp32"
-    """fp32 | bf16 (autocast of the networks' forward passes in updates; fp32 weights and losses) | auto (bf16 only
-    where the device has native bf16); config.json's resolved_precision says which one ran."""
-    device: str = "auto"
-    """Torch device of the networks: auto (CUDA when there is one) | cpu | cuda | cuda:N."""
-    torch_threads: int = 0
-    """Torch CPU threads; 0 (auto): one for state observations (their small networks lose more to a second
-    thread's waits than they gain; docs/benchmarks.md, "The quickstart's budget, and one thread for state runs"),
-    torch's default (a thread per core) for pixels; config.json's resolved_torch_threads says which ran. Use 1
-    per process for parallel runs."""
+    bc_steps: int = 50_000
+    """Behaviour-cloning gradient steps before fine-tuning (the paper's 50,000)."""
     eval_every: int = 5000
     """Env steps between evaluations (the public code: 10,000 frames)."""
     eval_episodes: int = 50
@@ -302,51 +189,26 @@ class TrainConfig:
     """Keep checkpoints/latest_replay_buffer.pkl once the run has finished (it is deleted otherwise)."""
     keep_checkpoints: bool = False
     """Also keep every checkpoint's model as checkpoints/step_N.zip (no replay buffer; about 4 MB each with the
-    256x256 networks), so the run can be probed afterwards where it dipped (benchmarks/critic_probe.py --model)."""
+    256x256 networks), so the run can be probed afterwards where it dipped."""
 
     def __post_init__(self) -> None:
         check_choice("method", self.method, tuple(METHODS))
-        if self.demo_batch_fraction != "auto" and not 0.0 <= self.demo_batch_fraction < 1.0:
-            raise ValueError(f"`demo_batch_fraction` must be in [0, 1) or auto, got {self.demo_batch_fraction!r}")
         check_choice("semantic source", self.semantic, SEMANTIC_SOURCES)
         if self.motion is not None:
             check_choice("motion source", self.motion, MOTION_SOURCES)
         check_choice("features", self.features, FEATURES)
         check_choice("protocol", self.protocol, tuple(PROTOCOLS))
-        check_choice("net", self.net, NETWORKS)
-        check_choice("conservative_form", self.conservative_form, CONSERVATIVE_FORMS)
-        check_choice("margin_floor", self.margin_floor, MARGIN_FLOORS)
-        if self.margin_floor != "none" and self.proposal_margin != "calibrated":
-            raise ValueError(f"margin_floor={self.margin_floor} floors the calibrated margin: it needs "
-                             f"proposal_margin=calibrated, got {self.proposal_margin!r}")
-        check_choice("margin_probes", self.margin_probes, ("auto", *MARGIN_PROBES))
-        if self.margin_probes == "pure" and not (self.proposal_margin == "calibrated" and self.margin_probe_every):
-            raise ValueError("margin_probes=pure measures the calibrated margin on its probe episodes: it needs "
-                             f"proposal_margin=calibrated and margin_probe_every >= 1, got {self.proposal_margin!r} "
-                             f"and {self.margin_probe_every}")
-        if self.reward_scale_episodes < 1:
-            raise ValueError(f"`reward_scale_episodes` must be >= 1, got {self.reward_scale_episodes}")
-        if self.reward_scale_episodes > 1 and self.obs != "state":
-            raise ValueError(f"reward_scale_episodes={self.reward_scale_episodes} rescales the reward wrapper's "
-                             f"episodes; obs={self.obs} learns its reward: leave it at 1")
-        if self.reward_scale_episodes > 1 and self.max_episode_steps is not None \
-                and self.reward_scale_episodes * self.max_episode_steps > self.learning_starts:
-            raise ValueError(f"reward_scale_episodes={self.reward_scale_episodes} episodes of {self.max_episode_steps} "
-                             f"steps do not end before learning_starts={self.learning_starts}: the first updates "
-                             "would see rewards at a scale still moving; lower it or raise learning_starts")
         check_choice("obs", self.obs, OBSERVATION_MODES)
         check_choice("policy_inputs", self.policy_inputs, POLICY_INPUTS)
         check_choice("demo_length", self.demo_length, DEMO_LENGTHS)
+        check_choice("pixel_reward_features", self.pixel_reward_features, PIXEL_REWARD_FEATURES)
+        check_choice("marginal preset", self.marginal, MARGINAL_PRESETS)
+        if not isinstance(self.learner_kwargs, dict):
+            raise ValueError(f"`learner_kwargs` must be a JSON object of learner settings, got {self.learner_kwargs!r}")
+        self.resolved_learner()  # every learner rule is checked where KOIDDPG checks it
         if self.policy_inputs == "relative" and self.obs != "state":
             raise ValueError(f"policy_inputs={self.policy_inputs} maps state observations; obs={self.obs} has "
                              "pixels: use policy_inputs=observation")
-        check_choice("pixel_reward_features", self.pixel_reward_features, PIXEL_REWARD_FEATURES)
-        if self.augmentation_pad < 0:
-            raise ValueError(f"`augmentation_pad` must be >= 0, got {self.augmentation_pad}")
-        check_choice("bc_weight_mode", self.bc_weight_mode, BC_WEIGHT_MODES)
-        check_choice("bc_loss_form", self.bc_loss_form, BC_LOSS_FORMS)
-        check_choice("precision", self.precision, PRECISIONS)
-        check_choice("marginal preset", self.marginal, MARGINAL_PRESETS)
         if self.task_variation is not None and not 0 <= self.task_variation < 50:
             raise ValueError(f"`task_variation` must be in [0, 49] or null, got {self.task_variation}")
         if not isinstance(self.env_kwargs, dict):
@@ -363,34 +225,20 @@ class TrainConfig:
         if self.semantic == "manual" and not self.semantic_indices and self.method in ("koi", "koi-no-mcm"):
             raise ValueError("semantic=manual needs `semantic_indices` (0-based, one per subgoal)")
         for name in ("steps", "bc_steps", "eval_every", "eval_episodes", "checkpoint_every", "num_demos",
-                     "batch_size", "buffer_size", "train_freq", "n_steps", "action_repeat",
-                     "gradient_steps", "frame_stack", "image_size", "reward_refresh_steps", "torch_threads"):
-            minimum = 0 if name in ("steps", "bc_steps", "torch_threads") else 1
+                     "action_repeat", "frame_stack", "image_size", "reward_refresh_steps"):
+            minimum = 0 if name in ("steps", "bc_steps") else 1
             if getattr(self, name) < minimum:
                 raise ValueError(f"`{name}` must be >= {minimum}, got {getattr(self, name)}")
 
-    def margin_probe_mode(self) -> Literal["ibrl", "pure"]:
-        """What the calibrated margin's probe episodes play: ``margin_probes`` with ``auto`` resolved.
+    def resolved_learner(self) -> dict[str, Any]:
+        """Every learner setting of the run: ``learner`` for this ``obs`` with ``learner_kwargs`` on top.
 
         Example:
-            >>> TrainConfig().margin_probe_mode(), TrainConfig(obs="pixels").margin_probe_mode()
-            ('pure', 'ibrl')
+            >>> config = TrainConfig(learner_kwargs={"bc_alpha": 0.1})
+            >>> config.resolved_learner()["bc_alpha"], TrainConfig(obs="pixels").resolved_learner()["proposals"]
+            (0.1, 'calibrated-mixed')
         """
-        if self.margin_probes != "auto":
-            return self.margin_probes
-        calibrated = self.proposal_margin == "calibrated" and self.margin_probe_every >= 1
-        return "pure" if calibrated and self.obs == "state" else "ibrl"
-
-    def torch_thread_count(self) -> int | None:
-        """The threads to give torch, or None to keep its default (``torch_threads`` 0 with pixels).
-
-        Example:
-            >>> TrainConfig().torch_thread_count(), TrainConfig(obs="pixels").torch_thread_count()
-            (1, None)
-        """
-        from koi_sb3.precision import resolve_torch_threads
-
-        return resolve_torch_threads(self.torch_threads, pixels=self.obs != "state")
+        return learner_settings(self.learner, pixels=self.obs != "state", **self.learner_kwargs)
 
     def key_state_recipe(self) -> tuple[str | None, MotionSource]:
         """(semantic source or None for the uniform marginal, motion source) for this method."""
@@ -402,36 +250,111 @@ class TrainConfig:
         return semantic, self.motion or motion
 
     def to_json(self) -> dict[str, Any]:
-        data = asdict(self)
+        """The config as JSON values, with its ``format`` (:data:`CONFIG_FORMAT`) first."""
+        data = {"format": CONFIG_FORMAT, **asdict(self)}
+        data["learner_kwargs"] = {key: list(value) if isinstance(value, tuple) else value
+                                  for key, value in self.learner_kwargs.items()}
         return {key: list(value) if isinstance(value, tuple) else value for key, value in data.items()}
 
 
 def config_for_protocol(protocol: str, **values: Any) -> TrainConfig:
-    """A config with a protocol preset's fields, then ``values`` on top.
+    """A config with a protocol preset's fields, then ``values`` on top; learner settings among ``values``
+    (``bc_alpha=0.1``) go into ``learner_kwargs``.
 
     Example:
         >>> config_for_protocol("fixed-variation", steps=100).task_variation
         0
+        >>> config_for_protocol("paper", bc_alpha=0.1).learner_kwargs
+        {'bc_alpha': 0.1}
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
-    return TrainConfig(protocol=protocol, **{**PROTOCOLS[protocol], **values})
+    fields_, learner = split_learner_settings({**PROTOCOLS[protocol], **values})
+    kwargs = {**fields_.pop("learner_kwargs", {}), **learner}
+    return TrainConfig(protocol=protocol, **fields_, learner_kwargs=kwargs)
+
+
+def with_settings(config: TrainConfig, **values: Any) -> TrainConfig:
+    """``config`` with ``values`` set: fields by name, learner settings into ``learner_kwargs``.
+
+    Example:
+        >>> with_settings(TrainConfig(), steps=10, tau=0.02).learner_kwargs
+        {'tau': 0.02}
+    """
+    fields_, learner = split_learner_settings(values)
+    kwargs = {**config.learner_kwargs, **fields_.pop("learner_kwargs", {}), **learner}
+    return replace(config, **fields_, learner_kwargs=kwargs)
+
+
+def split_learner_settings(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``values`` as (TrainConfig fields, learner settings), by name.
+
+    Example:
+        >>> split_learner_settings({"steps": 10, "tau": 0.02})
+        ({'steps': 10}, {'tau': 0.02})
+    """
+    learner = {key: value for key, value in values.items() if key in LEARNER_SETTINGS}
+    return {key: value for key, value in values.items() if key not in learner}, learner
+
+
+# Fields of format 1 (no `format` key) that were learner settings, and the ones removed since.
+_FORMAT_1_REMOVED = {"critic_warmup_steps": 0, "conservative_weight": 0.0, "noiseless_episode_every": 0,
+                     "return_gate": 0, "bc_on_replay": False, "margin_floor": "none", "reward_scale_episodes": 1}
+_FORMAT_1_DROPPED = ("return_gate_z", "conservative_form", "bc_proposals", "proposal_margin", "margin_probes",
+                     "proposal_margin_episodes", "margin_probe_every", "bc_batch_size", "bc_learning_rate",
+                     "augmentation_pad", "torch_threads", "device")
 
 
 def config_from_json(data: dict[str, Any]) -> TrainConfig:
-    """Rebuild a config from config.json (extra keys such as versions are ignored)."""
+    """Rebuild a config from config.json; one written before ``format`` 2 goes through :func:`migrate_config`."""
+    if data.get("format", 1) != CONFIG_FORMAT:
+        data = migrate_config(data)
     known = {f.name for f in fields(TrainConfig)}
     values: dict[str, Any] = {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()
-              if key in known}
-    if "protocol" not in data:
-        # Written before protocols existed: that code had the fixed variation and no target smoothing.
-        values = {**PROTOCOLS["fixed-variation"], "target_policy_noise": 0.0, "protocol": "fixed-variation",
-                  **values}
-    # Written before these fields existed: the code then had the defaults of the time.
-    values = {"bc_proposals": False, "features": "standardized", "proposal_margin": 0.0, "margin_probes": "ibrl",
-              "policy_inputs": "observation", "demo_length": "cut", "critic_layer_norm": False,
-              "demo_batch_fraction": 0.0, **values}
+                              if key in known}
     return TrainConfig(**values)
+
+
+def migrate_config(data: dict[str, Any]) -> dict[str, Any]:
+    """A format-1 config.json (learner settings as fields) as format 2, or a ValueError that says what to do.
+
+    The learner becomes ``koi`` with the settings it resolved to that differ from koi's as
+    ``learner_kwargs``; a run made with an option this version no longer has is refused.
+    """
+    if data.get("format", 1) != 1:
+        raise ValueError(f"config.json has format {data.get('format')!r}; this koi-sb3 reads formats 1 and "
+                         f"{CONFIG_FORMAT}: use the koi-sb3 version that wrote it")
+    if "protocol" not in data:
+        raise ValueError("config.json predates protocols: start the run afresh with this version")
+    for name, off in _FORMAT_1_REMOVED.items():
+        if data.get(name, off) != off:
+            raise ValueError(f"the run was made with `{name}={data[name]}`, an option this koi-sb3 no longer has "
+                             "(it was measured not to help: docs/concepts.md); start it afresh, or use the version "
+                             "that made it")
+    resolved = {"critic_layer_norm": data.get("resolved_critic_layer_norm", data.get("critic_layer_norm")),
+                "demo_batch_fraction": data.get("resolved_demo_batch_fraction", data.get("demo_batch_fraction")),
+                "proposals": _format_1_proposals(data)}
+    learner = {**{key: data[key] for key in LEARNER_SETTINGS if key in data}, **resolved}
+    koi = learner_settings("koi", pixels=data.get("obs", "state") != "state")
+    kwargs = {key: value for key, value in learner.items()
+              if value is not None and value != "auto" and _differs(value, koi[key])}
+    migrated = {key: value for key, value in data.items()
+                if key not in LEARNER_SETTINGS and key not in _FORMAT_1_REMOVED and key not in _FORMAT_1_DROPPED}
+    return {**migrated, "format": CONFIG_FORMAT, "learner": "koi", "learner_kwargs": kwargs}
+
+
+def _format_1_proposals(data: dict[str, Any]) -> str:
+    if not data.get("bc_proposals", False):
+        return "off"
+    if data.get("proposal_margin", 0.0) != "calibrated":
+        return "ibrl"
+    return "calibrated" if data.get("resolved_margin_probes", data.get("margin_probes")) == "pure" \
+        else "calibrated-mixed"
+
+
+def _differs(value: Any, preset: Any) -> bool:
+    return (list(value) if isinstance(value, tuple | list) else value) != \
+        (list(preset) if isinstance(preset, tuple | list) else preset)
 
 
 def checked_field_value(key: str, value: Any) -> Any:
@@ -447,9 +370,15 @@ def checked_field_value(key: str, value: Any) -> Any:
         ...
         ValueError: `steps` takes an integer; got 'many'
     """
+    if key in LEARNER_SETTINGS:
+        setting: Any = tuple(value) if isinstance(value, list) else value
+        return learner_settings("koi", **{key: setting})[key]
     hints = typing.get_type_hints(TrainConfig)
     if key not in hints:
-        raise ValueError(f"unknown config field `{key}`; the fields are: {', '.join(sorted(hints))}")
+        names = sorted({*hints, *LEARNER_SETTINGS} - {"learner_kwargs"})
+        close = difflib.get_close_matches(key, names, n=1)
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        raise ValueError(f"unknown config field `{key}`{hint}; the fields and learner settings are: {', '.join(names)}")
     value = tuple(value) if isinstance(value, list) else value
     expected = hints[key]
     if not _matches(value, expected):

@@ -54,7 +54,6 @@ from koi_sb3.keystates import (
     save_key_states,
 )
 from koi_sb3.learned_rewards import LearnedOTReward
-from koi_sb3.networks import policy_kwargs_for
 from koi_sb3.pixels import pixel_demos
 from koi_sb3.rewards import RewardScaler
 from koi_sb3.run_dir import (
@@ -286,35 +285,18 @@ def build_learned_reward(config: TrainConfig, demos: Sequence[Demonstration], ke
 
 def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration],
                 key_states: Sequence[KeyStates] = ()) -> KOIDDPG:
-    """The KOIDDPG learner of ``config`` on ``env`` (``key_states``: the marginals of a pixel run's reward)."""
+    """The KOIDDPG learner of ``config`` on ``env`` (``key_states``: the marginals of a pixel run's reward).
+
+    The learner is ``KOIDDPG(policy, env, demos, learner=config.learner, **config.learner_kwargs)``: the one
+    a user builds from Python, with the run's seed and reward settings.
+    """
     policy = {"state": "MlpPolicy", "pixels": "CnnPolicy", "pixels+state": "MultiInputPolicy"}[config.obs]
     if config.obs != "state" and not key_states:
         key_states = key_states_for(config, demos)
-    critic_layer_norm, demo_batch_fraction = get_suite(config.suite).critic_pieces(config)
-    return KOIDDPG(
-        policy, env, demos=observation_demos(config, demos, env.observation_space),
-        learned_reward=build_learned_reward(config, demos, key_states, env.observation_space),
-        augmentation_pad=config.augmentation_pad, bc_weight_mode=config.bc_weight_mode, bc_alpha=config.bc_alpha,
-        bc_loss_form=config.bc_loss_form, exploration_std=config.exploration_std,
-        critic_warmup_steps=config.critic_warmup_steps, conservative_weight=config.conservative_weight,
-        conservative_form=config.conservative_form, noiseless_episode_every=config.noiseless_episode_every,
-        return_gate=config.return_gate, return_gate_z=config.return_gate_z,
-        proposal_margin=config.proposal_margin, proposal_margin_episodes=config.proposal_margin_episodes,
-        margin_probe_every=config.margin_probe_every, margin_floor=config.margin_floor,
-        margin_probes=config.margin_probe_mode(),
-        target_policy_noise=config.target_policy_noise,
-        target_noise_clip=config.target_noise_clip, diagnostics_every=config.diagnostics_every,
-        learning_rate=config.learning_rate, buffer_size=config.buffer_size, learning_starts=config.learning_starts,
-        batch_size=config.batch_size, tau=config.tau, gamma=config.gamma, train_freq=config.train_freq,
-        n_steps=config.n_steps, gradient_steps=config.gradient_steps, demo_batch_fraction=demo_batch_fraction,
-        bc_on_replay=config.bc_on_replay, bc_proposals=config.bc_proposals, precision=config.precision,
-        torch_threads=config.torch_threads, success_bonus=config.success_bonus,
-        reward_scale_episodes=config.reward_scale_episodes,
-        reward_scale_target=config.reward_target,
-        device=config.device, seed=config.seed,
-        policy_kwargs=policy_kwargs_for(config.net, config.net_arch, config.n_critics,
-                                        critic_layer_norm=critic_layer_norm),
-    )
+    return KOIDDPG(policy, env, demos=observation_demos(config, demos, env.observation_space),
+                   learner=config.learner, **config.learner_kwargs,
+                   learned_reward=build_learned_reward(config, demos, key_states, env.observation_space),
+                   success_bonus=config.success_bonus, seed=config.seed)
 
 
 # ---- training -----------------------------------------------------------------------------------
@@ -366,8 +348,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
         else:
             model = build_model(config, env, demos, key_states)
             model.set_logger(make_logger(run_dir, 0))
-            model.pretrain_bc(config.bc_steps, config.bc_batch_size, config.bc_learning_rate,
-                              progress_bar=progress is not None)
+            model.pretrain_bc(config.bc_steps, progress_bar=progress is not None)
             record_evaluation(model, eval_env, config.eval_episodes, 0, evaluations, on_result)
         if config.method == "bc":
             # No fine-tuning: the BC policy is evaluated again at the step budget for the curves.

@@ -54,8 +54,7 @@ class FrameStackReplayBuffer(EpisodeRewardReplayBuffer):
     def __init__(self, buffer_size: int, observation_space: spaces.Space[Any], action_space: spaces.Space[Any],
                  device: th.device | str = "auto", n_envs: int = 1, optimize_memory_usage: bool = False,
                  handle_timeout_termination: bool = True, n_steps: int = 3, gamma: float = 0.99,
-                 info_key: str | None = REWARD_INFO_KEY, success_bonus: float = 0.0, scale_episodes: int = 1,
-                 scale_target: float = 10.0) -> None:
+                 info_key: str | None = REWARD_INFO_KEY, success_bonus: float = 0.0) -> None:
         if optimize_memory_usage:
             raise ValueError("FrameStackReplayBuffer stores each frame once already: leave optimize_memory_usage off")
         if n_steps < 1:
@@ -86,7 +85,7 @@ class FrameStackReplayBuffer(EpisodeRewardReplayBuffer):
         self.rewards = np.zeros((size, envs), dtype=np.float32)
         self.dones = np.zeros((size, envs), dtype=np.float32)
         self.timeouts = np.zeros((size, envs), dtype=np.float32)
-        self._init_episode_bookkeeping(n_steps, gamma, info_key, success_bonus, scale_episodes, scale_target)
+        self._init_episode_bookkeeping(n_steps, gamma, info_key, success_bonus)
 
     @property
     def nbytes(self) -> int:

@@ -118,20 +118,20 @@ def run_metadata() -> dict[str, Any]:
 
 
 def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
-    """The config JSON that config.json stores (and `--dry-run` prints, with ``extra`` entries)."""
+    """The config JSON that config.json stores (and `--dry-run` prints, with ``extra`` entries): the config, its
+    ``format``, every learner setting it resolves to, and the device, precision and threads they give here."""
     import torch
     from stable_baselines3.common.utils import get_device
 
-    from koi_sb3.precision import resolve_precision
-    from koi_sb3.suites import get_suite
+    from koi_sb3.precision import resolve_precision, resolve_torch_threads
 
-    device = get_device(config.device)
-    layer_norm, demo_fraction = get_suite(config.suite).critic_pieces(config)
-    return dumps(config, **run_metadata(), resolved_device=str(device),
-                 resolved_precision=resolve_precision(config.precision, device),
-                 resolved_critic_layer_norm=layer_norm, resolved_demo_batch_fraction=demo_fraction,
-                 resolved_margin_probes=config.margin_probe_mode(),
-                 resolved_torch_threads=config.torch_thread_count() or torch.get_num_threads(), **extra)
+    learner = config.resolved_learner()
+    device = get_device(learner["device"])
+    threads = resolve_torch_threads(learner["torch_threads"], pixels=config.obs != "state")
+    return dumps(config, **run_metadata(),
+                 resolved_learner={k: list(v) if isinstance(v, tuple) else v for k, v in learner.items()},
+                 resolved_device=str(device), resolved_precision=resolve_precision(learner["precision"], device),
+                 resolved_torch_threads=threads or torch.get_num_threads(), **extra)
 
 
 def write_config(run_dir: Path, config: TrainConfig) -> None:

@@ -64,8 +64,10 @@ Backend = Literal["local", "ray"]
 BACKENDS: tuple[str, ...] = ("local", "ray")
 SPEC_KEYS: tuple[str, ...] = ("root", "protocol", "workers", "grid", "fixed")
 RunStatus = Literal["new", "partial", "done", "failed"]
-# Operational fields: they change how a run executes, not what it computes, so not its directory.
-_NOT_IN_SETTING = ("seed", "torch_threads", "keep_replay_buffer", "checkpoint_every", "device")
+# Operational fields and learner settings: they change how a run executes, not what it computes, so not its
+# directory.
+_NOT_IN_SETTING = ("seed", "keep_replay_buffer", "checkpoint_every")
+_NOT_IN_LEARNER_SETTING = ("torch_threads", "device")
 # One thread per run for every numerical library: with one run per core, more threads only fight.
 THREAD_VARIABLES = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -82,6 +84,10 @@ def setting_id(config: TrainConfig) -> str:
     defaults = TrainConfig().to_json()
     data = {key: value for key, value in config.to_json().items()
             if key not in _NOT_IN_SETTING and value != defaults[key]}
+    if "learner_kwargs" in data:
+        data["learner_kwargs"] = {k: v for k, v in data["learner_kwargs"].items() if k not in _NOT_IN_LEARNER_SETTING}
+        if not data["learner_kwargs"]:
+            del data["learner_kwargs"]
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:8]
 
 

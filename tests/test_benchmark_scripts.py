@@ -141,38 +141,6 @@ def test_criteria_refuses_to_pool_one_seed_twice_with_a_message(tmp_path):
     assert "door-open-v3 koi[x] both hold seed(s) 0: pool each seed from one results file only" in done.stderr
 
 
-def test_marginal_mass_counts_the_states_through_the_first_success(tmp_path, monkeypatch):
-    import numpy as np
-
-    from koi_sb3.demos import Demonstration, save_demos
-    from koi_sb3.keystates import InfoFlagSemantic, compute_key_states, koi_weights, save_key_states
-
-    rng = np.random.default_rng(0)
-    success = np.arange(40) >= 4  # infos[t] comes with state t + 1: the first successful state is 5
-    demo = Demonstration(rng.normal(size=(41, 3)), rng.normal(size=(40, 2)), infos={"success": success})
-    run = tmp_path / "run"
-    run.mkdir()
-    save_demos(run / "demos.npz", [demo])
-    keys = compute_key_states(demo, InfoFlagSemantic(("success",)), "state")
-    save_key_states(run / "keystates.json", [keys])
-    monkeypatch.syspath_prepend(str(SCRIPTS))  # it imports benchmarks/cost.py, as when run as a script
-    record = load_script("marginal_mass").marginal_mass(run, 2, "success")
-    assert record["first_success"] == 5 and list(record["semantic"]) == [5] and record["through_state"] == 7
-    assert record["koi_mass"] == pytest.approx(float(keys.weights[:8].sum()))
-    assert record["uniform_mass"] == pytest.approx(8 / 41) and record["koi_mass"] > record["uniform_mass"]
-    held = load_script("marginal_mass").marginal_mass(run, 2, "success", "held-goal")
-    assert held["marginal"] == "held-goal" and held["koi_mass"] < record["koi_mass"]
-    assert held["koi_mass"] == pytest.approx(float(koi_weights(41, keys.semantic, keys.motion, "held-goal")[:8].sum()))
-    assert load_script("marginal_mass").reweighed(record, "held-goal")["koi_mass"] == pytest.approx(held["koi_mass"])
-    with pytest.raises(SystemExit, match="no info flag 'is_success'"):
-        load_script("marginal_mass").marginal_mass(run, 2, "is_success")
-    with pytest.raises(SystemExit, match="not a KOI run directory"):
-        load_script("marginal_mass").marginal_mass(tmp_path, 2, "success")
-    bad = subprocess.run([sys.executable, str(SCRIPTS / "marginal_mass.py"), str(run), "--after", "-1"],
-                         capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and "--after takes a count of states >= 0; got -1" in bad.stderr
-
-
 def test_reward_separation_auc_ranks_pairs_and_counts_ties_half(monkeypatch):
     import numpy as np
 
@@ -182,30 +150,6 @@ def test_reward_separation_auc_ranks_pairs_and_counts_ties_half(monkeypatch):
     assert auc(np.array([1.0]), np.array([2.0, 3.0])) == 0.0
     assert auc(np.array([2.0, 5.0]), np.array([2.0, 1.0])) == pytest.approx((0.5 + 1 + 1 + 1) / 4)
     assert auc(np.array([]), np.array([1.0])) is None and auc(np.array([1.0]), np.array([])) is None
-
-
-def test_reward_scale_spread_recovers_each_episodes_unscaled_ot_sum(monkeypatch):
-    import numpy as np
-    from gymnasium import spaces
-
-    from koi_sb3.buffers import EpisodeRewardReplayBuffer
-
-    box = spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32)
-    buffer = EpisodeRewardReplayBuffer(8, box, spaces.Box(-1, 1, (1,), dtype=np.float32), device="cpu", n_steps=1,
-                                       info_key="koi")
-    for raw in ([-0.5, -1.5], [-3.0, -1.0, -1.0]):
-        for t in range(len(raw)):
-            done = t == len(raw) - 1
-            info = {"koi": {"rewards": np.asarray(raw) * 5.0, "raw_rewards": np.asarray(raw), "scale": 5.0}}
-            obs = np.zeros((1, 2), np.float32)
-            buffer.add(obs, obs, np.zeros((1, 1), np.float32), np.zeros(1), np.array([done]), [info if done else {}])
-    monkeypatch.syspath_prepend(str(SCRIPTS))  # it imports benchmarks/cost.py, as when run as a script
-    script = load_script("reward_scale_spread")
-    np.testing.assert_allclose(script.episode_ot_sums(buffer), [-2.0, -5.0], rtol=1e-6)
-    for _ in range(3):  # past the buffer's 8 rows: the first episodes are gone
-        buffer.add(obs, obs, np.zeros((1, 1), np.float32), np.zeros(1), np.array([False]), [{}])
-    with pytest.raises(ValueError, match="has not wrapped around"):
-        script.episode_ot_sums(buffer)
 
 
 @pytest.mark.slow

@@ -1,6 +1,6 @@
 """The KOI expert marginal: a Gaussian mixture around key states.
 
-Three presets: two because the paper and its public code differ, and one of ours:
+Two presets, because the paper and its public code differ:
 
 ``"public-code"`` (default, what the released KOI code runs)
     ``nu = 1/N + sum_i A_i * N(t; k_i, var_i)``, then renormalised; the "sigma"
@@ -11,13 +11,7 @@ Three presets: two because the paper and its public code differ, and one of ours
     demo's steps; 10 and 25 are **standard deviations**, and there is no
     uniform floor, so states far from every key state get almost no mass.
 
-``"held-goal"`` (an option of ours, not the paper's)
-    ``"public-code"`` with the goal's amplitude spread evenly over the states from
-    the goal key state to the demo's end instead of a Gaussian at the goal, for a
-    full-length demo that reaches its goal early and then holds it (Meta-World's
-    under ``demo_length=full``), whose held states the Gaussian leaves at the floor.
-
-Amplitudes are the paper's in all three: 0.15 per semantic key state, 0.35 for the
+Amplitudes are the paper's in both: 0.15 per semantic key state, 0.35 for the
 last one (the task's goal), 0.05 per motion key state.
 
 Example:
@@ -57,8 +51,6 @@ class MarginalParameters:
     """Whether the spreads are variances (public code) or standard deviations (paper)."""
     uniform_floor: bool = True
     """Start from the uniform 1/N before adding the Gaussians (public code)."""
-    goal_hold: bool = False
-    """Spread the goal's amplitude evenly over the states from the goal key state to the end."""
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -67,7 +59,6 @@ class MarginalParameters:
 PRESETS: dict[str, MarginalParameters] = {
     "public-code": MarginalParameters(),
     "paper": MarginalParameters(spread_kind="std", uniform_floor=False),
-    "held-goal": MarginalParameters(goal_hold=True),
 }
 
 
@@ -90,7 +81,7 @@ def koi_weights(
         semantic: 0-based, strictly increasing semantic key states; the last is the goal.
             Empty gives the uniform (ROT) marginal.
         motion: 0-based motion key states.
-        preset: ``"public-code"`` (default), ``"paper"``, ``"held-goal"``, or a :class:`MarginalParameters`.
+        preset: ``"public-code"`` (default), ``"paper"``, or a :class:`MarginalParameters`.
         **overrides: fields of :class:`MarginalParameters` to change, e.g. ``goal_amplitude=0.5``.
 
     Returns:
@@ -118,13 +109,8 @@ def koi_weights(
 
     amplitudes = [parameters.semantic_amplitude] * (len(semantic) - 1) + [parameters.goal_amplitude]
     components = [(a, k, variance(parameters.semantic_spread)) for a, k in zip(amplitudes, semantic, strict=True)]
-    goal = semantic[-1]
-    if parameters.goal_hold:
-        components.pop()
     components += [(parameters.motion_amplitude, k, variance(parameters.motion_spread)) for k in motion]
     weights = np.full(n, 1.0 / n) if parameters.uniform_floor else np.zeros(n)
     for amplitude, centre, var in components:
         weights += amplitude * _gaussian(n, centre, var)
-    if parameters.goal_hold:
-        weights[goal:] += parameters.goal_amplitude / (n - goal)
     return weights / weights.sum()

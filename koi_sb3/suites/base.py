@@ -55,8 +55,6 @@ class Suite(abc.ABC):
         policy_inputs: the ``TrainConfig.policy_inputs`` values it supports (:meth:`input_map`).
         demo_lengths: the ``TrainConfig.demo_length`` values its expert records (``full`` is Meta-World's;
             ``auto`` is the suite's own choice).
-        state_critic_pieces: what ``auto`` means for ``critic_layer_norm`` and ``demo_batch_fraction`` in a
-            state run (Meta-World's: RLPD's pieces, measured; off elsewhere); pixel runs always get them off.
     """
 
     name: ClassVar[str]
@@ -66,7 +64,6 @@ class Suite(abc.ABC):
     has_expert: ClassVar[bool] = False
     policy_inputs: ClassVar[tuple[str, ...]] = ("auto", "observation")
     demo_lengths: ClassVar[tuple[str, ...]] = ("auto", "cut")
-    state_critic_pieces: ClassVar[tuple[bool, float]] = (False, 0.0)
 
     @abc.abstractmethod
     def check_task(self, task: str) -> None:
@@ -93,20 +90,6 @@ class Suite(abc.ABC):
         """What the actor and critic see of an observation ``(..., d) -> (..., k)`` for ``config.policy_inputs``;
         None when they see the observation as it is."""
         return None
-
-    def critic_pieces(self, config: TrainConfig) -> tuple[bool, float]:
-        """``(critic_layer_norm, demo_batch_fraction)`` of ``config``, each ``auto`` resolved: the suite's
-        ``state_critic_pieces`` for state observations, off for pixels (a learned reward has no demo rewards).
-
-        Example:
-            >>> from koi_sb3.config import TrainConfig
-            >>> from koi_sb3.suites import get_suite
-            >>> get_suite("metaworld").critic_pieces(TrainConfig()), get_suite("gymnasium").critic_pieces(TrainConfig())
-            ((True, 0.5), (False, 0.0))
-        """
-        norm, fraction = self.state_critic_pieces if config.obs == "state" else (False, 0.0)
-        return (norm if config.critic_layer_norm == "auto" else bool(config.critic_layer_norm),
-                fraction if config.demo_batch_fraction == "auto" else float(config.demo_batch_fraction))
 
     def record_expert_demos(self, config: TrainConfig, episodes: int,
                             out: str | os.PathLike[str]) -> list[Demonstration]:

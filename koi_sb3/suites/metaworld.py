@@ -59,7 +59,6 @@ class MetaWorldSuite(Suite):
     has_expert = True
     policy_inputs = ("auto", "observation", "relative")
     demo_lengths = ("auto", "cut", "full")
-    state_critic_pieces = (True, 0.5)  # RLPD's LayerNorm critic and half of each batch from the demo (session 13)
 
     def check_task(self, task: str) -> None:
         check_task(task)
