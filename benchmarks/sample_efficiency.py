@@ -19,7 +19,6 @@ import platform
 import shlex
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,7 @@ from typing import Any
 for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
-from koi_sb3.config import TrainConfig  # noqa: E402
+from koi_sb3.config import TrainConfig, with_settings  # noqa: E402
 from koi_sb3.run_dir import cpu_record, describe_cpu  # noqa: E402
 from koi_sb3.summary import format_steps, report_steps_for  # noqa: E402
 from koi_sb3.sweep import RunOutcome, SweepRun, run_sweep  # noqa: E402
@@ -102,7 +101,7 @@ def grid_runs(args: argparse.Namespace, overrides: dict[str, Any]) -> list[Sweep
                 grid = dict(task=task, method=method, seed=seed, steps=args.steps, eval_every=args.eval_every,
                             eval_episodes=args.eval_episodes, torch_threads=1,
                             checkpoint_every=max(args.steps // 4, 1000))
-                config = replace(TrainConfig(), **(grid | overrides))  # --set wins (checkpoint_every=10000, say)
+                config = with_settings(TrainConfig(), **(grid | overrides))  # --set wins (checkpoint_every=10000)
                 runs.append(SweepRun(config, args.root / task / label / f"seed{seed}", label))
     return runs
 

@@ -50,10 +50,9 @@ STEPS_FORMATTER = FuncFormatter(lambda steps, _: f"{steps / 1000:g}k" if steps e
 # Panels of plot_diagnostics: title -> the diag/ and train/ records drawn in it.
 DIAGNOSTIC_PANELS: dict[str, tuple[str, ...]] = {
     "critic against returns": ("diag/q_data", "diag/mc_return", "diag/q_policy", "diag/q_bc"),
-    "BC weight and preference": ("train/lambda", "diag/frac_policy_preferred", "gate/open"),
+    "BC weight and preference": ("train/lambda", "diag/frac_policy_preferred"),
     "actor against BC": ("diag/demo_mse", "diag/policy_shift"),
     "success of training episodes": ("rollout/success_rate",),
-    "return gate (OT returns)": ("gate/candidate_return", "gate/bc_return"),
     "calibrated proposal margin": ("proposals/gap_actor", "proposals/gap_bc", "proposals/margin",
                                    "proposals/actor_share"),
 }
@@ -69,7 +68,6 @@ PANEL_NOTES: dict[str, tuple[str, bool]] = {
                          "policy_shift: how far it moved from BC where it goes", False),
     "success of training episodes": ("share of the last 100 training episodes\n(with exploration noise) "
                                      "that succeeded", True),
-    "return gate (OT returns)": ("mean OT return of the gate's probes against BC's", False),
     "calibrated proposal margin": ("gap_*: the critic's overrating of each proposal's choices;\n"
                                    "margin: what the actor must beat BC by", False),
 }
@@ -244,7 +242,7 @@ def read_diagnostics(run_dir: str | os.PathLike[str]) -> dict[str, tuple[np.ndar
 
 def plot_diagnostics(run_dir: str | os.PathLike[str], out_png: str | os.PathLike[str]) -> dict[str, Any]:
     """The diagnostics of docs/training.md against env steps, one panel per question the run's logs can answer
-    (the return gate's and the calibrated margin's only for runs that have them); returns what it drew."""
+    (the calibrated margin's only for runs that have one); returns what it drew."""
     data = read_diagnostics(run_dir)
     if not data:
         raise ValueError(f"no diagnostics logged in {run_dir}/logs (KOIDDPG logs them every diagnostics_every steps)")

@@ -1,5 +1,4 @@
 import copy
-from collections import deque
 
 import gymnasium as gym
 import numpy as np
@@ -10,9 +9,10 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from koi_sb3 import KOIDDPG, KOIRewardWrapper
-from koi_sb3.buffers import EpisodeRewardReplayBuffer, discounted_returns
+from koi_sb3.buffers import EpisodeRewardReplayBuffer
 
-SMALL = {"learning_starts": 50, "batch_size": 32, "buffer_size": 2000, "seed": 0}
+# The public code's learner (no proposals, no RLPD pieces) unless a test asks for more; small budgets.
+SMALL = {"learner": "paper", "learning_starts": 50, "batch_size": 32, "buffer_size": 2000, "seed": 0}
 
 
 def wrapped_cartpole(demo, max_steps=40, **kwargs):
@@ -87,7 +87,8 @@ def test_other_lambda_modes(cartpole_demo):
     assert KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], bc_weight_mode="off",
                    **SMALL).bc_weight(observations, q).item() == 0.0
     linear = KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], bc_weight_mode="linear",
-                     bc_linear_schedule=(1.0, 0.1, 100), **SMALL)
+                     **SMALL)
+    linear.bc_linear_schedule = (1.0, 0.1, 100)
     linear.num_timesteps = 50
     assert linear.bc_weight(observations, q).item() == pytest.approx(0.55)
     with pytest.raises(ValueError, match="unknown bc_weight_mode"):
@@ -209,19 +210,6 @@ def test_bc_loss_forms_match_their_formulas(cartpole_demo):
     assert norm_model.bc_loss(observations, targets).item() == pytest.approx(error.abs().mean().item(), rel=1e-5)
 
 
-def test_critic_warmup_leaves_the_actor_alone(cartpole_demo):
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], critic_warmup_steps=10_000,
-                    **SMALL)
-    actor_before = [p.clone() for p in model.actor.parameters()]
-    critic_before = [p.clone() for p in model.critic.parameters()]
-    target_before = [p.clone() for p in model.critic_target.parameters()]
-    model.learn(300)
-    assert all(th.equal(a, b) for a, b in zip(actor_before, model.actor.parameters(), strict=True))
-    assert not all(th.equal(a, b) for a, b in zip(critic_before, model.critic.parameters(), strict=True))
-    # the critic's target follows the critic during the warm-up (otherwise it bootstraps from noise)
-    assert not all(th.equal(a, b) for a, b in zip(target_before, model.critic_target.parameters(), strict=True))
-
-
 def test_qfilter_uses_the_current_bc_actor_for_sampled_slots(cartpole_demo):
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
     model.learn(200)
@@ -278,7 +266,8 @@ def test_actor_loss_gives_q_gradient_to_out_of_range_actions(cartpole_demo):
     # Q(s, a) = a and pi(s) = bias = 0.95: with noise almost every sampled action leaves [-1, 1]
     # on the positive side. A hard clamp would zero the gradient there; the straight-through clamp keeps it.
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_weight_mode="off",
-                    actor_noise_std=10.0, policy_kwargs={"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, **SMALL)
+                    policy_kwargs={"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, **SMALL)
+    model.actor_noise_std = 10.0
     with th.no_grad():
         model.actor.mu[0].weight.zero_()
         model.actor.mu[0].bias.fill_(float(np.arctanh(0.95)))
@@ -347,25 +336,6 @@ def test_layer_norm_critic_trains_saves_and_loads(cartpole_demo, tmp_path):
         assert th.equal(a, b)
 
 
-def test_bc_on_replay_adds_the_pull_toward_pi_bc_on_replay_states(cartpole_demo):
-    # lam = 1 (constant): the loss is alpha * (L_BC(demo) + L_BC toward pi_bc on the replay states).
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_weight_mode="constant",
-                    bc_constant=1.0, bc_on_replay=True, actor_noise_std=0.0, **SMALL)
-    observations = th.randn((64, 4))
-    with th.no_grad():
-        for parameter in model.bc_actor.parameters():
-            parameter.add_(0.5 * th.randn_like(parameter))
-    th.manual_seed(0)
-    loss, stats = model.actor_loss(observations)
-    with th.no_grad():
-        expected_replay = model._bc_loss_of(model.bc_actor(observations) - model.actor(observations))
-    assert stats["bc_loss_replay"] == pytest.approx(expected_replay.item(), rel=1e-5)
-    model.bc_on_replay = False
-    th.manual_seed(0)
-    loss_without, _ = model.actor_loss(observations)
-    assert loss.item() == pytest.approx(loss_without.item() + model.bc_alpha * expected_replay.item(), rel=1e-4)
-
-
 def test_a_user_reset_between_learn_calls_drops_the_partial_episode(cartpole_demo):
     env = wrapped_cartpole(cartpole_demo, max_steps=40)
     model = KOIDDPG("MlpPolicy", env, demos=[cartpole_demo], learning_starts=20, batch_size=16, buffer_size=1000,
@@ -417,25 +387,6 @@ def test_one_reward_scale_per_run_shared_by_every_env(cartpole_demo):
     assert stored.sum() == pytest.approx(raw.sum() * scale, rel=1e-4)  # every episode, every env: raw x one scale
 
 
-def test_the_first_k_episodes_median_sets_the_reward_scale_for_every_env(cartpole_demo):
-    envs = DummyVecEnv([lambda k=k: wrapped_cartpole(cartpole_demo, max_steps=15 + 6 * k) for k in range(2)])
-    model = KOIDDPG("MlpPolicy", envs, demos=[cartpole_demo], learning_starts=10_000, batch_size=16,
-                    buffer_size=2000, reward_scale_episodes=5, seed=0)
-    recorder = _raw_reward_recorder()
-    model.learn(300, callback=recorder)
-    sums = [abs(float(raw.sum())) for raw in recorder.raw]
-    assert len(sums) > 5
-    scale = model.replay_buffer.reward_scale
-    assert scale == pytest.approx(10.0 / np.median(sums[:5]), rel=1e-6)
-    assert scale != pytest.approx(10.0 / sums[0], rel=1e-3)  # not the first episode's
-    assert all(scaler.scale == scale for scaler in envs.get_attr("scaler"))
-
-
-def test_reward_scale_episodes_is_checked(cartpole_demo):
-    with pytest.raises(ValueError, match="reward_scale_episodes"):
-        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], reward_scale_episodes=0, **SMALL)
-
-
 def test_the_reward_scale_is_saved_with_the_model(cartpole_demo, tmp_path):
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
     model.learn(100)
@@ -454,7 +405,8 @@ def test_actor_loss_matches_its_formula_at_a_fixed_lambda(cartpole_demo, lam):
     from koi_sb3.algorithm import straight_through_clamp
 
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_weight_mode="constant",
-                    bc_constant=lam, **SMALL)
+                    **SMALL)
+    model.bc_constant = lam
     # One repeated demo row, so the drawn demo batch cannot change the BC term.
     model.demo_observations = th.full((7, 4), 0.1)
     model.demo_actions = th.full((7, 1), 0.5)
@@ -543,7 +495,7 @@ def linear_opposite_policies(model):
 def test_bc_proposals_act_and_bootstrap_with_the_action_the_critic_prefers(cartpole_demo):
     shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
     plain = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **shapes, **SMALL)
-    ibrl = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True,
+    ibrl = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], proposals="ibrl",
                    **shapes, **SMALL)
     observations = th.zeros((5, 4))
     s0 = th.tensor([-1.0, -2.0, 3.0, 0.5, -0.1])
@@ -565,7 +517,7 @@ def test_bc_proposals_act_and_bootstrap_with_the_action_the_critic_prefers(cartp
 
 
 def test_one_critic_pass_scores_both_proposals_as_two_passes_would(cartpole_demo):
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True, **SMALL)
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], proposals="ibrl", **SMALL)
     th.manual_seed(0)
     observations, first, second = th.randn((7, 4)), th.rand((7, 1)) * 2 - 1, th.rand((7, 1)) * 2 - 1
     with th.no_grad():
@@ -577,33 +529,33 @@ def test_one_critic_pass_scores_both_proposals_as_two_passes_would(cartpole_demo
 def test_bc_proposals_do_not_ask_the_critic_while_the_actor_is_bc(cartpole_demo):
     # Before the actor's first update both proposals are one action: the critic is not run, the choice
     # is "none" (-1) for the margin's calibration, and the action is that action.
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True,
-                    proposal_margin="calibrated", **SMALL)
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo],
+                    proposals="calibrated-mixed", **SMALL)
     model.pretrain_bc(steps=5)
     calls = []
     hook = model.critic.register_forward_hook(lambda *_: calls.append(1))
     observations = th.randn((6, 4))
-    model._acting = True
+    model.proposals.acting = True
     with th.no_grad():
         assert th.equal(model.select_actions(observations), model.actor(observations))
-    assert calls == [] and model._last_choice.tolist() == [-1] * 6
+    assert calls == [] and model.proposals.last_choice.tolist() == [-1] * 6
     with th.no_grad():
         model.actor.mu[0].bias.add_(0.5)  # the actor moves: now the critic chooses
         model.select_actions(observations)
     hook.remove()
-    model._acting = False
+    model.proposals.acting = False
     assert calls == [1]  # one pass for both proposals
-    assert set(model._last_choice.tolist()) <= {0, 1}
+    assert set(model.proposals.last_choice.tolist()) <= {0, 1}
 
 
 def test_bc_proposals_learn_save_and_load(cartpole_demo, tmp_path):
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True, **SMALL)
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], proposals="ibrl", **SMALL)
     model.pretrain_bc(steps=20)
     model.learn(150)
     assert model.num_timesteps == 150 and model._n_updates > 0
     model.save(tmp_path / "model.zip")
     loaded = KOIDDPG.load(tmp_path / "model.zip", env=wrapped_cartpole(cartpole_demo))
-    assert loaded.bc_proposals
+    assert loaded.proposals.mode == "ibrl"
     observations = th.as_tensor(np.random.default_rng(0).normal(size=(16, 4)), dtype=th.float32)
     with th.no_grad():
         assert th.allclose(loaded.select_actions(observations), model.select_actions(observations))
@@ -620,136 +572,11 @@ def test_adam_runs_its_fused_kernel_unless_told_otherwise(cartpole_demo):
     assert isinstance(sgd.actor.optimizer, th.optim.SGD)
 
 
-def test_conservative_penalty_is_q_at_the_actor_minus_q_at_the_data_and_pushes_them_apart(cartpole_demo):
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], conservative_weight=1.0,
-                    **SMALL)
-    observations = th.randn((64, 4), generator=th.Generator().manual_seed(0))
-    data_actions = th.rand((64, 1), generator=th.Generator().manual_seed(1)) * 2 - 1
-    q_data = model.critic(observations, data_actions)
-    with th.no_grad():
-        q_actor = model.critic(observations, model.actor(observations))
-    expected = sum((qa - qd).mean() for qa, qd in zip(q_actor, q_data, strict=True))
-    penalty = model.conservative_penalty(observations, q_data)
-    assert penalty.item() == pytest.approx(expected.item(), abs=1e-6)
-    penalty.backward()
-    assert all(p.grad is None for p in model.actor.parameters())  # the actor is held fixed
-
-    def gap() -> float:
-        with th.no_grad():
-            return float(model._q(observations, data_actions).mean() - model._q(observations,
-                                                                                 model.actor(observations)).mean())
-    before = gap()
-    for _ in range(50):
-        model.critic.optimizer.zero_grad()
-        model.conservative_penalty(observations, model.critic(observations, data_actions)).backward()
-        model.critic.optimizer.step()
-    assert gap() > before + 0.01  # Q rose at the data's actions relative to the actor's
-    model.learn(150)  # and the update path runs with it
-    with pytest.raises(ValueError, match="conservative_weight"):
-        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), conservative_weight=-1.0, **SMALL)
-
-
-def test_cal_ql_floors_q_at_the_actor_by_the_data_returns_kept_in_the_buffer(cartpole_demo):
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], conservative_weight=1.0,
-                    conservative_form="cal-ql", **SMALL)
-    model.learn(200)  # the update path with the floor from the buffer's returns
-    buffer = model.replay_buffer
-    episode = buffer.recent_episodes(1)[0]
-    rewards = buffer.rewards[episode.rows, episode.env_index]
-    np.testing.assert_allclose(buffer.returns_to_go_at(np.asarray(episode.rows), np.full(len(episode.rows), 0))[:, 0],
-                               discounted_returns(rewards, model.gamma), rtol=1e-5)
-    observations = th.randn((16, 4), generator=th.Generator().manual_seed(0))
-    q_data = model.critic(observations, th.zeros((16, 1)))
-    with th.no_grad():
-        q_actor = model.critic(observations, model.actor(observations))
-    high = th.full((16, 1), 1e3)  # above every Q: the actor's side of the term is the floor, a constant
-    penalty = model.conservative_penalty(observations, q_data, high)
-    expected = sum((high - qd).mean() for qd in q_data)
-    assert penalty.item() == pytest.approx(expected.item(), rel=1e-6)
-    low = th.full((16, 1), -1e3)  # below every Q: the plain CQL term
-    plain = sum((qa - qd).mean() for qa, qd in zip(q_actor, q_data, strict=True))
-    assert model.conservative_penalty(observations, q_data, low).item() == pytest.approx(plain.item(), abs=1e-6)
-    with pytest.raises(ValueError, match="conservative_form"):
-        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), conservative_form="calql", **SMALL)
-
-
-def test_every_kth_training_episode_is_played_without_noise(cartpole_demo):
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
-                    noiseless_episode_every=2, exploration_std=0.5, learning_starts=10_000, batch_size=32,
-                    buffer_size=2000, seed=0)
-    model.learn(80)  # four 20-step episodes, no update: the actor is fixed
-    buffer = model.replay_buffer
-    episodes = buffer.recent_episodes(4)
-    assert len(episodes) == 4
-    for number, episode in enumerate(episodes, start=1):
-        rows = np.asarray(episode.rows)
-        with th.no_grad():
-            deterministic = model.actor(th.as_tensor(buffer.observations[rows, 0], dtype=th.float32)).numpy()
-        taken = buffer.actions[rows, 0]
-        assert np.allclose(taken, deterministic, atol=1e-5) == (number % 2 == 0), number
-    with pytest.raises(ValueError, match="noiseless_episode_every"):
-        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), noiseless_episode_every=-1, **SMALL)
-
-
-def test_return_gate_acts_with_bc_until_the_probes_reach_bc_return(cartpole_demo, tmp_path):
-    shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
-                    bc_proposals=True, noiseless_episode_every=2, return_gate=2, learning_starts=40, batch_size=16,
-                    buffer_size=2000, seed=0, **shapes)
-    model.learn(200)
-    # Every 2nd episode is noiseless: those ending by step 40 are BC's, the later ones the candidate's probes.
-    returns, ends = list(model.ot_episode_rewards), []
-    for episode in model.replay_buffer.recent_episodes(len(returns)):
-        ends.append((ends[-1] if ends else 0) + len(episode.rows))
-    assert len(ends) == len(returns) >= 6
-    noiseless = [(end, ret) for number, (end, ret) in enumerate(zip(ends, returns, strict=True), start=1)
-                 if number % 2 == 0]
-    assert model.gate_bc_returns == [ret for end, ret in noiseless if end <= 40] != []
-    assert list(model.gate_candidate_returns) == [ret for end, ret in noiseless if end > 40][-2:]
-    linear_opposite_policies(model)  # pi(s) = tanh(s0), pi_bc(s) = tanh(-s0), Q(s, a) = a
-    observations = th.zeros((3, 4))
-    observations[:, 0] = th.tensor([-1.0, 2.0, 0.5])
-    proposals = th.tanh(observations[:, :1].abs())
-    with th.no_grad():
-        model.gate_bc_returns, model.gate_candidate_returns = [-1.0], deque([-3.0, -2.0], maxlen=2)
-        assert not model.actor_gate_open  # mean -2.5 < -1: BC acts and is evaluated
-        assert th.allclose(model.select_actions(observations), th.tanh(-observations[:, :1]))
-        model._probing = True  # a probe episode plays the proposals all the same
-        assert th.allclose(model.select_actions(observations), proposals)
-        model._probing = False
-        model.gate_candidate_returns.append(0.0)  # the last two, -2 and 0: mean -1, standard error 1
-        assert not model.actor_gate_open  # level with BC's -1, not one standard error above it
-        model.return_gate_z = 0.0
-        assert model.actor_gate_open  # at least BC's mean is enough with z = 0
-        model.return_gate_z = 1.0
-        model.gate_candidate_returns.extend([-0.5, 0.5])  # mean 0, standard error 0.5: 1 >= 0.5
-        assert model.actor_gate_open
-        assert th.allclose(model.select_actions(observations), proposals)
-    model.save(tmp_path / "gated.zip")
-    loaded = KOIDDPG.load(tmp_path / "gated.zip")
-    assert loaded.actor_gate_open and list(loaded.gate_candidate_returns) == [-0.5, 0.5]
-
-    env = wrapped_cartpole(cartpole_demo, max_steps=20)
-    with pytest.raises(ValueError, match="bc_proposals"):
-        KOIDDPG("MlpPolicy", env, return_gate=2, noiseless_episode_every=2, **SMALL)
-    with pytest.raises(ValueError, match="noiseless_episode_every"):
-        KOIDDPG("MlpPolicy", env, return_gate=2, bc_proposals=True, **SMALL)
-    with pytest.raises(ValueError, match="return_gate_z"):
-        KOIDDPG("MlpPolicy", env, return_gate=2, bc_proposals=True, noiseless_episode_every=2, return_gate_z=-1.0,
-                **SMALL)
-    with pytest.raises(ValueError, match="random_warmup"):
-        KOIDDPG("MlpPolicy", env, return_gate=2, bc_proposals=True, noiseless_episode_every=2, random_warmup=True,
-                **SMALL)
-    early = KOIDDPG("MlpPolicy", env, bc_proposals=True, noiseless_episode_every=2, return_gate=2,
-                    learning_starts=10, batch_size=8, seed=0)
-    with pytest.raises(RuntimeError, match="no noiseless episode before learning_starts=10"):
-        early.learn(60)
-
-
 def test_proposal_margin_holds_bc_until_the_actor_beats_it_by_the_margin(cartpole_demo):
     shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
-    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_proposals=True,
-                    proposal_margin=1.0, **shapes, **SMALL)
+    model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], proposals="ibrl",
+                    **shapes, **SMALL)
+    model.proposals.margin = 1.0  # a margin the calibration would have measured
     linear_opposite_policies(model)  # Q(s, pi(s)) - Q(s, pi_bc(s)) = 2 tanh(s0)
     observations = th.zeros((4, 4))
     s0 = th.tensor([-1.0, 2.0, 0.5, 0.6])  # 2 tanh(s0): -1.52, 1.93, 0.92, 1.07
@@ -759,19 +586,20 @@ def test_proposal_margin_holds_bc_until_the_actor_beats_it_by_the_margin(cartpol
         expected = th.where(actor_wins, th.tanh(s0)[:, None], th.tanh(-s0)[:, None])
         assert th.allclose(model.select_actions(observations), expected)
         assert th.allclose(model.next_values(observations), expected)  # the target bootstraps with the same rule
-        model.margin = 0.0  # IBRL's rule: the larger Q
+        model.proposals.margin = 0.0  # IBRL's rule: the larger Q
         assert th.allclose(model.next_values(observations), th.tanh(s0.abs())[:, None])
 
 
 def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_steps(cartpole_demo, tmp_path):
     shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
-                    bc_proposals=True, proposal_margin="calibrated", proposal_margin_episodes=5,
-                    learning_starts=10_000, batch_size=16, buffer_size=2000, seed=0, **shapes)
+                    learner="paper", proposals="calibrated-mixed", learning_starts=10_000, batch_size=16,
+                    buffer_size=2000, seed=0, **shapes)
+    model.proposals.WINDOW = 5
     model.learn(40)  # no update: the actor is still BC's copy, so its proposal is BC's and no choice is made
     buffer = model.replay_buffer
     copied = buffer.pos
-    assert copied == 40 and (model.bc_chosen[:copied, 0] == -1).all()
+    assert copied == 40 and (model.proposals.chosen[:copied, 0] == -1).all()
     with th.no_grad():  # the actor leaves BC's copy, as at its first update; the critic and both policies stay fixed
         model.actor.mu[0].bias.add_(0.5)
     model.learn(100, reset_num_timesteps=False)  # five more episodes
@@ -783,12 +611,12 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
     with th.no_grad():  # each step recorded which proposal acted: the one with the larger Q
         q_bc = model._q(observations, model.bc_actor(observations))
         use_bc = q_bc > model._q(observations, model.actor(observations))
-    np.testing.assert_array_equal(model.bc_chosen[rows, 0], use_bc[:, 0].numpy().astype(np.int8))
-    assert model.margin == 0.0 and model.margin_record == {}  # not calibrated before learning_starts
+    np.testing.assert_array_equal(model.proposals.chosen[rows, 0], use_bc[:, 0].numpy().astype(np.int8))
+    assert model.proposals.margin == 0.0 and model.proposals.record == {}  # not calibrated before learning_starts
 
     taken = buffer.actions[rows, 0, 0]
     actor = taken > np.median(taken)
-    model.bc_chosen[rows, 0] = (~actor).astype(np.int8)  # the actor "acted" on the larger half of the actions
+    model.proposals.chosen[rows, 0] = (~actor).astype(np.int8)  # the actor "acted" on the larger half of the actions
     returns = buffer.returns_to_go_at(rows, columns)[:, 0]
     with th.no_grad():
         for critic in (model.critic, model.critic_target):
@@ -797,102 +625,75 @@ def test_calibrated_margin_is_the_critics_excess_over_the_returns_on_the_actors_
     # Q = 0 everywhere (the end values too): the gaps are minus the returns the steps got.
     expected = max(0.0, float(returns[~actor].mean() - returns[actor].mean()))
     assert min(actor.sum(), (~actor).sum()) >= 30
-    assert model.calibrate_proposal_margin(min_steps=30) == pytest.approx(expected, abs=1e-5)
-    assert model.margin_record["actor_share"] == pytest.approx(float(actor.mean()))
-    assert model.margin_record["gap_bc"] == pytest.approx(-float(returns[~actor].mean()), abs=1e-5)
-    model.margin_floor = "bc-gap"  # the margin at least the critic's overrating of BC's own steps
-    with th.no_grad():  # Q = 100 everywhere: every step overrated, BC's by more than the actor's excess
-        model.critic.q_networks[0][0].bias.fill_(100.0)
-    floored, record = model.calibrate_proposal_margin(min_steps=30), model.margin_record
-    assert record["gap_bc"] > record["gap_actor"] - record["gap_bc"] + 0.5 and floored == record["gap_bc"]
-    model.margin_floor = "none"
-    assert model.calibrate_proposal_margin(min_steps=30) == max(0.0, record["gap_actor"] - record["gap_bc"])
-    with th.no_grad():
-        model.critic.q_networks[0][0].bias.zero_()
-    assert model.calibrate_proposal_margin(min_steps=30) == pytest.approx(expected, abs=1e-5)
+    assert model.proposals.calibrate(model, min_steps=30) == pytest.approx(expected, abs=1e-5)
+    assert model.proposals.record["actor_share"] == pytest.approx(float(actor.mean()))
+    assert model.proposals.record["gap_bc"] == pytest.approx(-float(returns[~actor].mean()), abs=1e-5)
     with th.no_grad():  # Q(s, a) = 50 a: the actor's steps (the larger actions) rated above BC's
         model.critic.q_networks[0][0].weight[0, 4] = 50.0
-    overrated = model.calibrate_proposal_margin(min_steps=30)
+    overrated = model.proposals.calibrate(model, min_steps=30)
     assert overrated > expected + 1.0
-    assert model.margin_record["gap_actor"] > model.margin_record["gap_bc"]
-    model.bc_chosen[rows, 0] = 1  # no actor step in the window: the margin stays as it was
-    assert model.calibrate_proposal_margin(min_steps=30) == overrated and model.margin_record["actor_share"] == 0.0
+    assert model.proposals.record["gap_actor"] > model.proposals.record["gap_bc"]
+    model.proposals.chosen[rows, 0] = 1  # no actor step in the window: the margin stays as it was
+    assert model.proposals.calibrate(model, min_steps=30) == overrated and model.proposals.record["actor_share"] == 0.0
 
     linear_opposite_policies(model)  # Q(s, pi(s)) - Q(s, pi_bc(s)) = 2 tanh(s0): 0.92 at s0 = 0.5
     states = th.zeros((1, 4))
     states[0, 0] = 0.5
-    model.margin, model._acting = 1.0, True
+    model.proposals.margin, model.proposals.acting = 1.0, True
     with th.no_grad():
         for episode_num, expected_action in ((0, -0.5), (3, 0.5)):  # every 4th episode is a probe: no margin
             model._episode_num = episode_num
             assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[expected_action]])))
-        model._acting = False  # evaluation and targets keep the margin in every episode
+        model.proposals.acting = False  # evaluation and targets keep the margin in every episode
         assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[-0.5]])))
-    model._acting = False
+    model.proposals.acting = False
     model.save(tmp_path / "margin.zip")  # the margin travels with the model; the per-slot choices do not
     loaded = KOIDDPG.load(tmp_path / "margin.zip")
-    assert loaded.margin == 1.0 and (loaded.bc_chosen == -1).all()
-
-    env = wrapped_cartpole(cartpole_demo)
-    for bad, match in (({"proposal_margin": -1.0}, "number >= 0 or 'calibrated'"),
-                       ({"proposal_margin": "bogus"}, "number >= 0 or 'calibrated'"),
-                       ({"proposal_margin_episodes": 21}, r"proposal_margin_episodes` must be in \[1, 20\]"),
-                       ({"margin_probe_every": -1}, "margin_probe_every` must be >= 0"),
-                       ({"proposal_margin": "calibrated", "margin_floor": "bogus"}, "unknown margin_floor 'bogus'"),
-                       ({"proposal_margin": 0.5, "margin_floor": "bc-gap"}, "needs proposal_margin='calibrated'")):
-        with pytest.raises(ValueError, match=match):
-            KOIDDPG("MlpPolicy", env, bc_proposals=True, **bad, **SMALL)
-    with pytest.raises(ValueError, match="needs `bc_proposals=True`"):
-        KOIDDPG("MlpPolicy", env, proposal_margin="calibrated", **SMALL)
+    assert loaded.proposals.margin == 1.0 and (loaded.proposals.chosen == -1).all()
+    assert loaded.proposals.chosen.shape == (loaded.buffer_size, 1)
+    with pytest.raises(ValueError, match="unknown proposals 'bogus'; choose one of off, ibrl, calibrated"):
+        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), proposals="bogus", **SMALL)
 
 
 def test_pure_margin_probes_play_one_proposal_each_and_alone_set_the_margin(cartpole_demo):
     shapes = {"policy_kwargs": {"net_arch": {"pi": [], "qf": []}, "n_critics": 1}, "target_policy_noise": 0.0}
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
-                    bc_proposals=True, proposal_margin="calibrated", margin_probes="pure", margin_probe_every=2,
-                    proposal_margin_episodes=20, learning_starts=10_000, batch_size=16, buffer_size=2000, seed=0,
-                    **shapes)
+                    learner="paper", proposals="calibrated", learning_starts=10_000, batch_size=16, buffer_size=2000,
+                    seed=0, **shapes)
+    model.proposals.PROBE_EVERY = 2
     linear_opposite_policies(model)  # the two proposals differ on every state; Q(s, pi) - Q(s, pi_bc) <= 2
-    model.margin = 100.0  # outside the probes BC's proposal acts everywhere
+    model.proposals.margin = 100.0  # outside the probes BC's proposal acts everywhere
     model.learn(200)
     episodes = model.replay_buffer.recent_episodes(20)
     assert 8 <= len(episodes) < 20  # every finished episode of the run, the first one included
     for number, episode in enumerate(episodes):
-        codes = model.bc_chosen[episode.rows, 0]
+        codes = model.proposals.chosen[episode.rows, 0]
         probe = (number + 1) % 2 == 0  # every 2nd episode; the probes alternate actor, BC, actor, ...
         expected = (2 if (number + 1) // 2 % 2 else 3) if probe else 1
         assert (codes == expected).all(), (number, codes)
 
     buffer = model.replay_buffer
     rows = np.concatenate([e.rows for e in episodes])
-    codes = model.bc_chosen[rows, 0]
+    codes = model.proposals.chosen[rows, 0]
     returns = buffer.returns_to_go_at(rows, np.zeros(len(rows), dtype=np.int64))[:, 0]
     with th.no_grad():  # Q = 0 everywhere (the end values too): each gap is minus the return the step got
         for critic in (model.critic, model.critic_target):
             critic.q_networks[0][0].weight.zero_()
     # Only the pure probes count: the actor's probes against BC's, not BC's steps of the other episodes.
     expected = max(0.0, float(returns[codes == 3].mean() - returns[codes == 2].mean()))
-    assert model.calibrate_proposal_margin(min_steps=20) == pytest.approx(expected, abs=1e-5)
-    assert model.margin_record["gap_bc"] == pytest.approx(-float(returns[codes == 3].mean()), abs=1e-5)
-    assert model.margin_record["actor_share"] == pytest.approx(float((codes == 2).mean()))
+    assert model.proposals.calibrate(model, min_steps=20) == pytest.approx(expected, abs=1e-5)
+    assert model.proposals.record["gap_bc"] == pytest.approx(-float(returns[codes == 3].mean()), abs=1e-5)
+    assert model.proposals.record["actor_share"] == pytest.approx(float((codes == 2).mean()))
 
     linear_opposite_policies(model)
     states = th.zeros((1, 4))
     states[0, 0] = 0.5  # Q(s, pi(s)) - Q(s, pi_bc(s)) = 0.92, under the margin of 100
-    model.margin_probes, model.margin, model._episode_num = "pure", 100.0, 1  # the 2nd episode: the actor's probe
+    model.proposals.margin, model._episode_num = 100.0, 1  # the 2nd episode: the actor's probe
     with th.no_grad():
-        model._acting = True
+        model.proposals.acting = True
         assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[0.5]])))
-        model._acting = False  # evaluation and targets keep the margin in every episode
+        model.proposals.acting = False  # evaluation and targets keep the margin in every episode
         assert th.allclose(model.select_actions(states), th.tanh(th.tensor([[-0.5]])))
-
-    env = wrapped_cartpole(cartpole_demo)
-    for bad, match in (({"proposal_margin": "calibrated", "margin_probes": "bogus"}, "unknown margin_probes 'bogus'"),
-                       ({"proposal_margin": 0.5, "margin_probes": "pure"}, "needs proposal_margin='calibrated'"),
-                       ({"proposal_margin": "calibrated", "margin_probes": "pure", "margin_probe_every": 0},
-                        "margin_probe_every >= 1, got 'calibrated' and 0")):
-        with pytest.raises(ValueError, match=match):
-            KOIDDPG("MlpPolicy", env, bc_proposals=True, **bad, **SMALL)
 
 
 def test_set_training_mode_skips_the_walk_only_when_actor_and_critic_are_already_in_that_mode(cartpole_demo,
@@ -939,8 +740,7 @@ def test_a_state_learner_runs_on_one_torch_thread_unless_told_otherwise(cartpole
         th.set_num_threads(2)
         KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], **SMALL)
         assert th.get_num_threads() == 1  # the library is as fast as the CLI by default
-        th.set_num_threads(2)
-        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], torch_threads=None, **SMALL)
+        KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], torch_threads=2, **SMALL)
         assert th.get_num_threads() == 2
         with pytest.raises(ValueError, match="torch_threads"):
             KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], torch_threads=-1, **SMALL)
@@ -955,3 +755,32 @@ def test_bc_progress_off_a_terminal_is_a_line_every_tenth_and_verbose_logs_the_l
     progress = [line for line in lines if line.startswith("BC pretraining: ")]
     assert [line.split()[2] for line in progress] == [f"{k * 20}/200" for k in range(1, 11)]
     assert sum(line.startswith("| bc/") for line in lines) == 2, lines  # SB3's stdout logger, every 100 steps
+
+
+def test_the_python_learner_is_the_one_the_cli_builds_to_the_bit():
+    """KOIDDPG("MlpPolicy", env, demos=...) and `koi-sb3 train`'s learner for the same env: the same settings,
+    and the same networks after the same first 200 updates from the same seed."""
+    from koi_sb3.config import config_for_protocol
+    from koi_sb3.demos import Demonstration
+    from koi_sb3.pipeline import build_model, build_training_env, key_states_for, observation_demos
+
+    config = config_for_protocol("paper", task="drawer-close-v3", seed=3, learning_starts=300)
+    rng = np.random.default_rng(0)  # a stand-in demo of the 39 values (the OT reward needs no success here)
+    demo = Demonstration(rng.uniform(-0.5, 0.5, (61, 39)), rng.uniform(-1, 1, (60, 4)),
+                         infos={"success": (np.arange(60) >= 50).astype(float)})
+    keys = key_states_for(config, [demo])
+
+    def trained(model):  # each model seeds torch and numpy when it is built: build, then train, one at a time
+        model.pretrain_bc(steps=20)
+        return model.learn(700)  # 300 seed steps, then an update every 2 steps: 200 updates
+
+    from_cli = trained(build_model(config, build_training_env(config, [demo], keys), [demo], keys))
+    env = build_training_env(config, [demo], keys)
+    from_python = trained(KOIDDPG("MlpPolicy", env, demos=observation_demos(config, [demo], env.observation_space),
+                                  learning_starts=300, seed=3))
+    assert from_python.learner_settings == from_cli.learner_settings == config.resolved_learner()
+    assert from_python.learner_settings["proposals"] == "calibrated" and from_python.critic_layer_norm
+    assert from_cli._n_updates == from_python._n_updates == 200
+    for a, b in zip(from_cli.policy.parameters(), from_python.policy.parameters(), strict=True):
+        assert th.equal(a, b)
+    assert from_cli.proposals.margin == from_python.proposals.margin

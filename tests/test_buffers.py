@@ -195,42 +195,9 @@ def _add_scaled_episode(buffer, raw, first_scale):
         buffer.add(obs, obs + 0.5, np.zeros((1, 1), np.float32), np.zeros(1), np.array([done]), [info])
 
 
-def _scale_buffer(scale_episodes, buffer_size=100):
-    return EpisodeRewardReplayBuffer(buffer_size, BOX, ACTION, device="cpu", n_steps=1, gamma=GAMMA, info_key="koi",
-                                     scale_episodes=scale_episodes, scale_target=10.0)
-
-
-def test_the_scale_is_set_by_the_median_of_the_first_k_episodes_and_rewrites_them():
-    buffer = _scale_buffer(3)
-    raws = [[-0.5, -0.5], [-1.0, -3.0], [-2.0, 0.0], [-4.0, -4.0]]  # |sums| 1, 4, 2, then 8
-    scales = []
-    for raw in raws:
-        _add_scaled_episode(buffer, raw, first_scale=10.0)  # the env's own first-episode scale: 10 / 1
-        scales.append(buffer.reward_scale)
-    assert scales == [10.0, 10.0 / 2.5, 10.0 / 2.0, 10.0 / 2.0]  # medians 1, 2.5, 2; the 4th leaves it
-    np.testing.assert_allclose(buffer.rewards[:8, 0], np.concatenate(raws) * 5.0, rtol=1e-6)
-    np.testing.assert_allclose(buffer.returns_to_go[:2, 0], [-2.5 - GAMMA * 2.5, -2.5], rtol=1e-6)
-    assert buffer.ready[:8, 0].all()
-    assert len(buffer.recent_episodes(10)) == 4  # each episode counted once, however often rewritten
-
-
-def test_one_episode_keeps_the_first_episodes_scale():
-    buffer = _scale_buffer(1)
+def test_one_scale_per_run_from_its_first_episode():
+    buffer = EpisodeRewardReplayBuffer(100, BOX, ACTION, device="cpu", n_steps=1, gamma=GAMMA, info_key="koi")
     for raw in ([-0.5, -0.5], [-2.0, -2.0]):
         _add_scaled_episode(buffer, raw, first_scale=10.0)
     assert buffer.reward_scale == 10.0
     np.testing.assert_allclose(buffer.rewards[:4, 0], [-5.0, -5.0, -20.0, -20.0])
-
-
-def test_only_the_rows_still_stored_are_rewritten():
-    buffer = _scale_buffer(3, buffer_size=5)
-    for raw in ([-1.0, -1.0], [-2.0, -2.0], [-3.0, -3.0]):  # the third wraps onto the first's row 0
-        _add_scaled_episode(buffer, raw, first_scale=5.0)
-    assert buffer.reward_scale == 10.0 / 4.0
-    np.testing.assert_allclose(buffer.rewards[:, 0], [-7.5, -2.5, -5.0, -5.0, -7.5])  # row 0: the third's
-    np.testing.assert_allclose(buffer.returns_to_go[1, 0], -2.5)
-
-
-def test_scale_episodes_must_be_positive():
-    with pytest.raises(ValueError, match="scale_episodes"):
-        _scale_buffer(0)

@@ -1,6 +1,5 @@
 import csv
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -8,7 +7,7 @@ import torch
 from clitools import invoke
 
 from koi_sb3.algorithm import KOIDDPG
-from koi_sb3.config import TrainConfig
+from koi_sb3.config import TrainConfig, with_settings
 from koi_sb3.demos import load_demos
 from koi_sb3.features import relative_state
 from koi_sb3.pipeline import train
@@ -63,14 +62,17 @@ def test_bad_train_options(tmp_path):
     result = invoke("train", "--method", "gail", "--out", tmp_path / "r", "--dry-run")
     assert result.exit_code == 2 and "unknown method 'gail'" in result.output
     result = invoke("train", "--set", "colour=red", "--dry-run")
-    assert result.exit_code == 2 and "--set colour=red: unknown config field colour; the fields are" in result.output
+    assert result.exit_code == 2 and "--set colour=red: unknown config field colour; the fields and learner settings" \
+        in result.output
+    result = invoke("train", "--set", "bc_alfa=0.1", "--dry-run")
+    assert result.exit_code == 2 and "unknown config field bc_alfa (did you mean bc_alpha?)" in result.output
     result = invoke("train", "--indices", "a,b", "--dry-run")
     assert result.exit_code == 2 and "comma-separated integers" in result.output
 
 
 @pytest.mark.parametrize(("setting", "message"), [
-    ("net_arch=1024,1024", "a JSON list of integers such as [1024,1024]"),
-    ("net_arch=1024", "a JSON list of integers"),
+    ("net_arch=1024,1024", "a list of layer widths such as [256, 256]"),
+    ("net_arch=1024", "a list of layer widths"),
     ("steps=1e3", "an integer"),
     ("learning_rate=fast", "a number"),
     ("critic_layer_norm=1", "true or false"),
@@ -86,14 +88,15 @@ def test_dry_run_shows_what_it_resolved(tmp_path):
                              "task_variation=null", "--out", tmp_path / "r", "--dry-run").output)
     assert data["out"] == str(tmp_path / "r") and data["resolved_motion"] == "none"
     assert data["resolved_semantic"] == "auto"  # resolved on the demos, when the run has them
-    assert data["learning_rate"] == 1.0 and data["task_variation"] is None
+    assert data["learner_kwargs"]["learning_rate"] == 1.0 and data["task_variation"] is None
 
 
 def test_dry_run_prints_resolved_config():
     result = invoke("train", "--method", "rot", "--steps", "123", "--set", "n_critics=1", "--dry-run")
     assert result.exit_code == 0
     data = json.loads(result.output)
-    assert data["method"] == "rot" and data["steps"] == 123 and data["n_critics"] == 1
+    assert data["method"] == "rot" and data["steps"] == 123 and data["learner_kwargs"] == {"n_critics": 1}
+    assert data["resolved_learner"]["n_critics"] == 1 and data["format"] == 2
     assert data["versions"]["stable-baselines3"] and "git_revision" in data
     assert data["cpu"] == cpu_record()  # runs of one config part on CPUs that round differently
 
@@ -113,102 +116,78 @@ def test_the_cpu_record_reads_the_first_processor(tmp_path):
 def test_protocol_presets_and_explicit_options():
     paper = json.loads(invoke("train", "--dry-run").output)
     assert paper["protocol"] == "paper" and paper["task_variation"] is None and paper["action_repeat"] == 2
-    assert (paper["bc_steps"], paper["learning_starts"], paper["eval_episodes"]) == (50_000, 6000, 50)
-    assert paper["bc_weight_mode"] == "qfilter" and paper["target_noise_clip"] == 0.3
-    assert (paper["critic_layer_norm"], paper["demo_batch_fraction"]) == ("auto", "auto")
-    assert (paper["resolved_critic_layer_norm"], paper["resolved_demo_batch_fraction"]) == (True, 0.5)
-    for pixels in (["--obs", "pixels"], ["--set", "obs=pixels"]):  # auto is off for pixels, however obs is given
+    assert (paper["bc_steps"], paper["eval_episodes"], paper["learner"], paper["learner_kwargs"]) == (
+        50_000, 50, "koi", {})
+    learner = paper["resolved_learner"]
+    assert (learner["learning_starts"], learner["bc_weight_mode"], learner["target_noise_clip"]) == (
+        6000, "qfilter", 0.3)
+    assert (learner["proposals"], learner["critic_layer_norm"], learner["demo_batch_fraction"]) == (
+        "calibrated", True, 0.5)
+    assert paper["resolved_torch_threads"] == 1  # auto: one thread for state runs
+    for pixels in (["--obs", "pixels"], ["--set", "obs=pixels"]):  # however obs is given
         config = json.loads(invoke("train", *pixels, "--dry-run").output)
-        assert (config["resolved_critic_layer_norm"], config["resolved_demo_batch_fraction"]) == (False, 0.0)
-    assert (paper["margin_probes"], paper["resolved_margin_probes"], config["resolved_margin_probes"]) == (
-        "auto", "pure", "ibrl")
-    assert paper["torch_threads"] == 0 and paper["resolved_torch_threads"] == 1  # auto: one thread for state runs
+        resolved = config["resolved_learner"]
+        assert (resolved["proposals"], resolved["critic_layer_norm"], resolved["demo_batch_fraction"]) == (
+            "calibrated-mixed", False, 0.0)
     assert config["resolved_torch_threads"] == torch.get_num_threads()  # pixels keep torch's default
     three = json.loads(invoke("train", "--obs", "pixels", "--set", "torch_threads=3", "--dry-run").output)
-    assert three["resolved_torch_threads"] == 3
+    assert three["resolved_torch_threads"] == 3 and three["learner_kwargs"] == {"torch_threads": 3}
     negative = invoke("train", "--set", "torch_threads=-1", "--dry-run")
     assert negative.exit_code != 0 and "torch_threads" in negative.output and ">= 0" in negative.output
-    off = json.loads(invoke("train", "--set", "demo_batch_fraction=0", "--dry-run").output)
-    assert (off["resolved_critic_layer_norm"], off["resolved_demo_batch_fraction"]) == (True, 0.0)
+    off = json.loads(invoke("train", "--set", "demo_batch_fraction=0", "--dry-run").output)["resolved_learner"]
+    assert (off["critic_layer_norm"], off["demo_batch_fraction"]) == (True, 0.0)
+    public = json.loads(invoke("train", "--learner", "paper", "--dry-run").output)["resolved_learner"]
+    assert (public["proposals"], public["critic_layer_norm"], public["demo_batch_fraction"]) == ("off", False, 0.0)
     fixed = json.loads(invoke("train", "--protocol", "fixed-variation", "--bc-steps", "300", "--dry-run").output)
-    assert fixed["task_variation"] == 0 and fixed["action_repeat"] == 1 and fixed["bc_weight_mode"] == "linear"
-    assert fixed["bc_steps"] == 300  # an explicit option wins over the preset
+    assert fixed["task_variation"] == 0 and fixed["action_repeat"] == 1 and fixed["bc_steps"] == 300
+    assert fixed["resolved_learner"] == learner  # a protocol says nothing about the learner
     assert paper["keep_replay_buffer"] is False
     assert json.loads(invoke("train", "--keep-buffer", "--dry-run").output)["keep_replay_buffer"] is True
     result = invoke("train", "--protocol", "papr", "--dry-run")
     assert result.exit_code == 2 and "unknown --protocol 'papr'" in result.output and "fixed-variation" in result.output
+    result = invoke("train", "--learner", "ibrl", "--dry-run")
+    assert result.exit_code == 2 and "unknown learner 'ibrl'; choose one of koi, paper" in result.output
 
 
-def test_configs_from_before_protocols_keep_their_setting():
+def test_a_format_1_config_migrates_to_its_learner_or_is_refused():
     from koi_sb3.config import config_from_json
 
-    old = config_from_json({"task": "drawer-open-v3", "steps": 100, "bc_steps": 2000})
-    assert (old.protocol, old.task_variation, old.action_repeat, old.target_policy_noise) == (
-        "fixed-variation", 0, 1, 0.0)
     assert config_from_json(TrainConfig(steps=5).to_json()) == TrainConfig(steps=5)
-    # A paper-protocol run from before IBRL proposals and relative features were the default resumes as it began.
-    before = {key: value for key, value in TrainConfig(features="standardized").to_json().items()
-              if key not in ("bc_proposals", "precision", "device")}
-    resumed = config_from_json(before)
-    assert (resumed.bc_proposals, resumed.features, resumed.precision) == (False, "standardized", "fp32")
-    assert TrainConfig().bc_proposals and TrainConfig().features == "relative"
-    # One from before session 11's defaults (relative policy inputs, full demos, the calibrated margin) too.
-    before = {key: value for key, value in TrainConfig().to_json().items()
-              if key not in ("policy_inputs", "demo_length", "proposal_margin")}
-    resumed = config_from_json(before)
-    assert (resumed.policy_inputs, resumed.demo_length, resumed.proposal_margin) == ("observation", "cut", 0.0)
-    # And one from before RLPD's critic pieces existed (issue 11): they stay off.
-    before = {key: value for key, value in TrainConfig().to_json().items()
-              if key not in ("critic_layer_norm", "demo_batch_fraction")}
-    assert get_suite("metaworld").critic_pieces(config_from_json(before)) == (False, 0.0)
-    # And one from before pure margin probes were the default (session 26): its probes keep IBRL's rule.
-    before = {key: value for key, value in TrainConfig().to_json().items() if key != "margin_probes"}
-    assert config_from_json(before).margin_probe_mode() == "ibrl"
+    format_1 = {"protocol": "paper", "task": "door-open-v3", "steps": 100, "bc_steps": 2000, "learning_starts": 6000,
+                "bc_proposals": True, "proposal_margin": "calibrated", "margin_probes": "auto",
+                "resolved_margin_probes": "pure", "critic_layer_norm": "auto", "resolved_critic_layer_norm": True,
+                "demo_batch_fraction": "auto", "resolved_demo_batch_fraction": 0.5, "bc_alpha": 0.05,
+                "net_arch": [256, 256], "return_gate": 0, "return_gate_z": 1.0, "held": "ignored"}
+    migrated = config_from_json(format_1)
+    assert (migrated.task, migrated.steps, migrated.learner, migrated.learner_kwargs) == (
+        "door-open-v3", 100, "koi", {"bc_alpha": 0.05})
+    public = config_from_json({**format_1, "bc_proposals": False, "resolved_critic_layer_norm": False,
+                               "resolved_demo_batch_fraction": 0.0, "bc_alpha": 0.03})
+    assert public.resolved_learner() == TrainConfig(learner="paper").resolved_learner()
+    with pytest.raises(ValueError, match="made with `return_gate=3`, an option this koi-sb3 no longer has"):
+        config_from_json({**format_1, "return_gate": 3})
+    with pytest.raises(ValueError, match=r"config\.json has format 7"):
+        config_from_json({**format_1, "format": 7})
 
 
-def test_meta_world_defaults_of_sessions_11_and_13_apply_to_state_runs_only():
+def test_every_suite_gets_the_same_learner_and_only_meta_world_maps_its_inputs():
     from koi_sb3.config import config_for_protocol
     from koi_sb3.pipeline import learner_inputs
 
-    metaworld = get_suite("metaworld")
     paper = config_for_protocol("paper", task="drawer-open-v3")
-    assert (paper.proposal_margin, learner_inputs(paper)(np.zeros(39)).shape) == ("calibrated", (11,))
-    assert metaworld.critic_pieces(paper) == (True, 0.5)  # RLPD's critic pieces, session 13
-    assert metaworld.critic_pieces(TrainConfig(task="bin-picking-v3")) == (True, 0.5)  # the Python API's too
-    pixels = config_for_protocol("paper", task="drawer-open-v3", obs="pixels")
-    assert metaworld.input_map(pixels) is None  # auto: relative only for state vectors
-    assert metaworld.critic_pieces(pixels) == (False, 0.0)  # a learned pixel reward has no demo rewards
-    assert metaworld.critic_pieces(replace(paper, demo_batch_fraction=0.25)) == (True, 0.25)
-    assert metaworld.critic_pieces(replace(paper, critic_layer_norm=False)) == (False, 0.5)
-    fixed = config_for_protocol("fixed-variation", task="drawer-open-v3")
-    assert (fixed.policy_inputs, fixed.demo_length, fixed.proposal_margin) == ("observation", "cut", 0.0)
-    assert metaworld.critic_pieces(fixed) == (False, 0.0)
     native = config_for_protocol("native", suite="gymnasium", task="Pendulum-v1")
-    get_suite("gymnasium").check(native)  # auto is every suite's own choice
-    assert get_suite("gymnasium").critic_pieces(native) == (False, 0.0)
-    with pytest.raises(ValueError, match=r"`demo_batch_fraction` must be in \[0, 1\) or auto, got 1.0"):
-        TrainConfig(demo_batch_fraction=1.0)
-    assert replace(paper, margin_floor="bc-gap").margin_floor == "bc-gap"
-    with pytest.raises(ValueError, match="margin_floor=bc-gap floors the calibrated margin: it needs proposal_margin"):
-        replace(fixed, margin_floor="bc-gap")  # the fixed-variation preset's margin is 0
-    assert replace(paper, margin_probes="pure").margin_probes == "pure"
-    with pytest.raises(ValueError, match="margin_probes=pure measures the calibrated margin on its probe episodes"):
-        replace(fixed, margin_probes="pure")
-    with pytest.raises(ValueError, match="unknown margin_probes 'mixed'; choose one of auto, ibrl, pure"):
-        replace(paper, margin_probes="mixed")
-    # auto: pure probes where the calibrated margin runs on state observations, IBRL's rule everywhere else
-    assert (paper.margin_probes, paper.margin_probe_mode()) == ("auto", "pure")
-    assert replace(paper, margin_probes="ibrl").margin_probe_mode() == "ibrl"
-    for other in (fixed, native, replace(paper, obs="pixels"), replace(paper, margin_probe_every=0)):
-        assert other.margin_probe_mode() == "ibrl"
-    assert native.proposal_margin == 0.0 and learner_inputs(native)(np.zeros(3)).shape == (3,)
-    # The paper preset's 6,000 seed steps hold 40 episodes of 150 steps: the scale may take all of them, not 41.
-    assert (paper.reward_scale_episodes, replace(paper, reward_scale_episodes=40).reward_scale_episodes) == (1, 40)
-    with pytest.raises(ValueError, match="reward_scale_episodes=41 episodes of 150 steps do not end before "
-                                         "learning_starts=6000"):
-        replace(paper, reward_scale_episodes=41)
-    with pytest.raises(ValueError, match="reward_scale_episodes=2 rescales the reward wrapper's episodes; obs=pixels"):
-        replace(paper, reward_scale_episodes=2, obs="pixels")
+    get_suite("gymnasium").check(native)
+    assert paper.resolved_learner() == native.resolved_learner() == TrainConfig().resolved_learner()
+    assert learner_inputs(paper)(np.zeros(39)).shape == (11,) and learner_inputs(native)(np.zeros(3)).shape == (3,)
+    pixels = config_for_protocol("paper", task="drawer-open-v3", obs="pixels")
+    assert get_suite("metaworld").input_map(pixels) is None  # auto: relative only for state vectors
+    fixed = config_for_protocol("fixed-variation", task="drawer-open-v3")
+    assert (fixed.policy_inputs, fixed.demo_length) == ("observation", "cut")
+    with pytest.raises(ValueError, match=r"`demo_batch_fraction` must be in \[0, 1\), got 1.0"):
+        TrainConfig(learner_kwargs={"demo_batch_fraction": 1.0})
+    with pytest.raises(ValueError, match="unknown proposals 'pure'; choose one of off, ibrl, calibrated"):
+        with_settings(paper, proposals="pure")
+    assert with_settings(paper, proposals="ibrl").resolved_learner()["proposals"] == "ibrl"
 
 
 def test_keystates_command(demo_file):
@@ -304,8 +283,9 @@ class InterruptAt:
 
 
 def test_ctrl_c_leaves_a_checkpoint_that_resume_continues(demo_file, tmp_path):
-    config = TrainConfig(steps=600, demos=str(demo_file), max_episode_steps=60, learning_starts=100, batch_size=64,
-                         bc_steps=20, eval_every=200, eval_episodes=1, checkpoint_every=10_000)
+    config = TrainConfig(steps=600, demos=str(demo_file), max_episode_steps=60, bc_steps=20, eval_every=200,
+                         eval_episodes=1, checkpoint_every=10_000,
+                         learner_kwargs={"learning_starts": 100, "batch_size": 64})
     run = tmp_path / "run"
     first = train(config, run, progress=InterruptAt(350))
     assert first.interrupted and (run / "checkpoints" / "latest.zip").exists()
@@ -416,9 +396,9 @@ def test_corrupt_input_files_get_one_line_and_leave_a_restartable_run(demo_file,
 def test_an_unknown_bc_weight_mode_is_refused_before_anything_is_written(tmp_path):
     result = invoke("train", "--set", "bc_weight_mode=bogus", "--out", tmp_path / "run")
     assert result.exit_code == 2
-    assert "bc_weight_mode takes one of qfilter, constant, linear, off; got 'bogus'" in result.output
+    assert "unknown bc_weight_mode 'bogus'; choose one of qfilter, constant, linear, off" in result.output
     result = invoke("train", "--set", "bc_loss_form=l3", "--out", tmp_path / "run")
-    assert result.exit_code == 2 and "bc_loss_form takes one of gaussian-nll, norm; got 'l3'" in result.output
+    assert result.exit_code == 2 and "unknown bc_loss_form 'l3'; choose one of gaussian-nll, norm" in result.output
     assert not (tmp_path / "run").exists()
 
 

@@ -57,18 +57,6 @@ def test_presets_differ_as_documented():
     assert width(public) < width(paper)
 
 
-def test_held_goal_spreads_the_goal_over_the_held_states():
-    public = koi_weights(150, semantic=(40, 60), motion=(20,), preset="public-code")
-    held = koi_weights(150, semantic=(40, 60), motion=(20,), preset="held-goal")
-    # every held state far from the other key states gets the same weight: floor + 0.35 / 90 ...
-    np.testing.assert_allclose(held[80:], held[80])
-    assert np.isclose(held[80] / held[0], (1 / 150 + 0.35 / 90) / (1 / 150), rtol=1e-3)
-    # ... so the held goal keeps more mass than under the goal Gaussian, and the approach less
-    assert held[60:].sum() > public[60:].sum() and held[:60].sum() < public[:60].sum()
-    # before the goal the two differ only by normalisation (the same Gaussians on the same floor)
-    np.testing.assert_allclose(held[:45] / held[:45].sum(), public[:45] / public[:45].sum(), rtol=1e-3)
-
-
 def test_empty_semantic_gives_uniform():
     np.testing.assert_allclose(koi_weights(10, semantic=()), np.full(10, 0.1))
 

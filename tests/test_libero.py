@@ -67,7 +67,7 @@ def test_a_saved_state_renders_the_frame_it_had(bowl_env):
 def test_suite_preset_and_pixels_plus_state():
     config = config_for_protocol("libero", suite="libero", task=PAPER_TASKS[0], obs="pixels+state")
     assert (config.max_episode_steps, config.action_repeat, config.frame_stack, config.image_size) == (200, 1, 1, 128)
-    assert (config.num_demos, config.exploration_std, config.success_bonus) == (5, 0.05, 5.0)
+    assert (config.num_demos, config.success_bonus, config.learner_kwargs) == (5, 5.0, {})  # the learner is koi
     env = get_suite("libero").make_env(config)
     observation, _ = env.reset()
     assert observation["pixels"].shape == (3, 128, 128) and observation["pixels"].dtype == np.uint8

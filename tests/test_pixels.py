@@ -290,7 +290,7 @@ def test_dict_observations_train_with_multi_input_policy():
     demo = pixel_cartpole_demo(include_state=True)
     reward = LearnedOTReward([demo.observations], env.observation_space, refresh_every=20)
     model = KOIDDPG("MultiInputPolicy", env, demos=[demo], learned_reward=reward, learning_starts=20, batch_size=8,
-                    seed=0, bc_proposals=True, diagnostics_every=20, device="cpu")
+                    seed=0, proposals="ibrl", diagnostics_every=20, device="cpu")
     model.pretrain_bc(5, batch_size=8)
     model.learn(45)
     result = evaluate_success(model, pixel_cartpole(include_state=True), episodes=2)

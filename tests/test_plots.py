@@ -18,18 +18,18 @@ def write_progress(run_dir, rows):
         writer.writerows(rows)
 
 
-def test_diagnostics_draw_the_return_gate_only_for_gated_runs(tmp_path):
+def test_diagnostics_draw_the_margin_only_for_runs_that_calibrate_one(tmp_path):
     plain = [{"time/total_timesteps": step, "diag/q_data": -1.0 - step / 1000, "train/lambda": 0.3}
              for step in (1000, 2000)]
-    gated = [{**row, "gate/open": float(step == 2000), "gate/candidate_return": -9.0 + step / 1000,
-              "gate/bc_return": -8.0} for row, step in zip(plain, (1000, 2000), strict=True)]
+    calibrated = [{**row, "proposals/margin": step / 1000, "proposals/gap_actor": 2.0, "proposals/gap_bc": 1.0}
+                  for row, step in zip(plain, (1000, 2000), strict=True)]
     write_progress(tmp_path / "plain", plain)
-    write_progress(tmp_path / "gated", gated)
+    write_progress(tmp_path / "calibrated", calibrated)
     drawn = plot_diagnostics(tmp_path / "plain", tmp_path / "plain.png")
-    assert not any(key.startswith("gate/") for key in drawn) and (tmp_path / "plain.png").stat().st_size > 0
-    drawn = plot_diagnostics(tmp_path / "gated", tmp_path / "gated.png")
-    assert list(drawn["gate/open"][1]) == [0.0, 1.0] and list(drawn["gate/candidate_return"][1]) == [-8.0, -7.0]
-    assert (tmp_path / "gated.png").stat().st_size > 0
+    assert not any(key.startswith("proposals/") for key in drawn) and (tmp_path / "plain.png").stat().st_size > 0
+    drawn = plot_diagnostics(tmp_path / "calibrated", tmp_path / "calibrated.png")
+    assert list(drawn["proposals/margin"][1]) == [1.0, 2.0] and list(drawn["diag/q_data"][1]) == [-2.0, -3.0]
+    assert (tmp_path / "calibrated.png").stat().st_size > 0
 
 
 def test_diagnostics_put_shares_on_a_0_1_axis_mark_lone_records_and_say_what_each_panel_means():

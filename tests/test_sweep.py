@@ -41,7 +41,13 @@ def test_seeds_share_a_setting_and_a_changed_setting_gets_a_new_directory(tmp_pa
     assert [(r.config.method, r.config.seed) for r in runs] == [("koi", 0), ("koi", 1), ("rot", 0), ("rot", 1)]
     assert runs[0].run_dir.parent == runs[1].run_dir.parent != runs[2].run_dir.parent
     assert runs[0].run_dir == tmp_path / "drawer-open-v3" / runs[0].run_dir.parent.name / "seed0"
-    assert all(r.config.torch_threads == 1 and r.config.protocol == "paper" for r in runs)
+    assert all(r.config.learner_kwargs["torch_threads"] == 1 and r.config.protocol == "paper" for r in runs)
+    threads = SweepSpec.from_dict({"root": str(tmp_path), "grid": {"method": ["koi", "rot"], "seed": [0, 1]},
+                                   "fixed": {"steps": 500, "torch_threads": 2, "device": "cpu"}})
+    assert [r.run_dir for r in threads.runs()] == [r.run_dir for r in runs]  # how a run executes is no setting
+    tuned = SweepSpec.from_dict({"root": str(tmp_path), "grid": {"bc_alpha": [0.03, 0.1]}, "fixed": {"steps": 500}})
+    assert [r.config.learner_kwargs["bc_alpha"] for r in tuned.runs()] == [0.03, 0.1]
+    assert len({r.run_dir for r in tuned.runs()}) == 2
     longer = SweepSpec.from_dict({"root": str(tmp_path), "grid": {"method": ["koi", "rot"], "seed": [0, 1]},
                                   "fixed": {"steps": 600}})
     assert {r.run_dir for r in longer.runs()}.isdisjoint({r.run_dir for r in runs})
@@ -68,8 +74,8 @@ def test_a_sweep_over_a_gymnasium_env(tmp_path):
     ("[grid]\nseed = 3\n", "[grid] seed takes a non-empty list of values; got 3"),
     ("[grid]\nseed = [0]\n[fixed]\nseed = 1\n", "`seed` is in both [grid] and [fixed]"),
     ("[fixed]\nsteps = 'many'\n", "[fixed] `steps` takes an integer; got 'many'"),
-    ("[fixed]\nmargin_probes = 'mixed'\n", "`margin_probes` takes one of ibrl, pure, auto; got 'mixed'"),
-    ("[fixed]\nproposal_margin = 'big'\n", "`proposal_margin` takes calibrated or a number; got 'big'"),
+    ("[fixed]\nproposals = 'mixed'\n", "unknown proposals 'mixed'; choose one of off, ibrl, calibrated"),
+    ("[fixed]\nmargin_probes = 'pure'\n", "unknown config field `margin_probes`"),
     ("protocol = 'easy'\n", "unknown protocol 'easy'"),
     ("[grid]\ntask = ['drawer-opne-v3']\n", "unknown Meta-World task 'drawer-opne-v3'"),
     ("[grid]\nseed = [0, 0]\n", "resolve to the same config"),
