@@ -34,33 +34,29 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import copy
-from collections import deque
 from collections.abc import Sequence
 from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3 import DDPG
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
-from stable_baselines3.common.utils import configure_logger, obs_as_tensor, polyak_update
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import configure_logger, polyak_update
 from torch.nn import functional as F
 
 from koi_sb3.buffers import EpisodeRewardReplayBuffer, discounted_returns
 from koi_sb3.choices import BC_WEIGHT_MODES
-from koi_sb3.demo_transitions import demo_transitions, sample_rows
+from koi_sb3.demo_transitions import concatenate_samples
 from koi_sb3.demos import Demonstration
 from koi_sb3.diagnostics import critic_diagnostics
 from koi_sb3.encoders import DrQPolicy, is_pixel_space
-from koi_sb3.episode_rewards import REWARD_INFO_KEY, EpisodeRewards
-from koi_sb3.learned_rewards import LearnedOTReward, unflatten_observations
+from koi_sb3.episode_learning import EpisodeRewardDDPG
+from koi_sb3.episode_rewards import REWARD_INFO_KEY
+from koi_sb3.learned_rewards import LearnedOTReward
 from koi_sb3.learners import learner_settings
 from koi_sb3.networks import KOIPolicy, policy_kwargs_for
-from koi_sb3.pixel_buffer import FrameStackReplayBuffer
-from koi_sb3.pixels import PIXELS_KEY, random_shift
 from koi_sb3.precision import autocast, resolve_precision, resolve_torch_threads
 from koi_sb3.progress import progress_lines
 from koi_sb3.proposals import BCProposals
@@ -89,41 +85,28 @@ def straight_through_clamp(actions: th.Tensor, low: float = -1.0, high: float = 
     return actions + (actions.clamp(low, high) - actions).detach()
 
 
-def concatenate_samples(first: ReplayBufferSamples, second: ReplayBufferSamples) -> ReplayBufferSamples:
-    """Two batches of transitions as one, row-wise (fields that are None in either stay None)."""
-    fields: Any = (None if a is None or b is None else th.cat([a, b]) for a, b in zip(first, second, strict=True))
-    return ReplayBufferSamples(*fields)
-
-
 def _batch_size(observations: Any) -> int:
     return int(next(iter(observations.values())).shape[0] if isinstance(observations, dict) else observations.shape[0])
 
 
-class KOIDDPG(DDPG):
+class KOIDDPG(EpisodeRewardDDPG):
     """DDPG for online imitation from a behaviour-cloned start (the paper's learning paradigm).
 
     Args:
         policy, env: as in SB3's DDPG; wrap the env in :class:`koi_sb3.KOIRewardWrapper`.
         demos: demonstrations for BC pretraining and the BC regulariser.
-        learner: the preset every other hyperparameter defaults to: ``"koi"`` or ``"paper"``
-            (:data:`koi_sb3.learners.LEARNERS`; :data:`koi_sb3.learners.LEARNER_SETTINGS` says what
-            each setting does). A keyword left at None takes the preset's value for this env's kind of
-            observation; ``learner_settings`` holds what was resolved.
+        learner: the preset (``"koi"`` or ``"paper"``, :mod:`koi_sb3.learners`) that every hyperparameter
+            left at None takes its value from, for this env's kind of observation; ``learner_settings`` holds
+            what was resolved, :data:`koi_sb3.learners.LEARNER_SETTINGS` what each setting does.
         success_bonus: added to each step's reward in a successful episode (the paper's LIBERO: 5).
-        reward_info_key: the info key with the episode's rewards (see the buffer); None lets the
-            learner write rewards itself (``learned_reward``).
-        learned_reward: OT rewards on the learner's own features, computed when each episode ends
-            (pixels; :class:`koi_sb3.learned_rewards.LearnedOTReward`); the env then needs no reward
-            wrapper, and ``reward_info_key`` is ignored.
-        policy_kwargs: SB3's; merged over the preset's network (``net``, ``net_arch``, ``n_critics``,
-            ``critic_layer_norm``). Adam runs its fused kernel unless it names another optimizer.
-        Others (``tensorboard_log``, ``verbose``, ``seed``, ``action_noise``): as in SB3's DDPG.
+        reward_info_key, learned_reward: where the OT rewards come from (:mod:`koi_sb3.episode_learning`).
+        policy_kwargs: SB3's, merged over the preset's network; Adam runs its fused kernel unless it names
+            another optimizer. The rest: as in SB3's DDPG.
 
     Attributes:
-        bc_constant: ``lam`` of ``bc_weight_mode="constant"`` (0.9, the paper's real robot).
-        bc_linear_schedule: ``(start, end, env_steps)`` of ``"linear"`` (the paper's linear(1, 0.1, 20000)).
-        actor_noise_std: std of the noise on the policy's action inside the actor loss and the Q-filter (the
-            public code samples it): ``exploration_std``.
+        bc_constant, bc_linear_schedule: ``lam`` of ``bc_weight_mode`` ``"constant"`` (0.9, the paper's real
+            robot) and ``"linear"`` (``(start, end, env_steps)``, the paper's linear(1, 0.1, 20000)).
+        actor_noise_std: std of the noise on the policy's action in the actor loss (``exploration_std``).
         proposals: the :class:`koi_sb3.proposals.BCProposals` that pick the action that acts.
     """
 
@@ -144,50 +127,24 @@ class KOIDDPG(DDPG):
     augmentation_pad: int
     torch_threads: int
 
-    def __init__(
-        self,
-        policy: str | type,
-        env: GymEnv | str,
-        demos: Sequence[Demonstration] = (),
-        *,
-        learner: str = "koi",
-        bc_weight_mode: str | None = None,
-        bc_alpha: float | None = None,
-        bc_loss_form: str | None = None,
-        bc_batch_size: int | None = None,
-        bc_learning_rate: float | None = None,
-        exploration_std: float | None = None,
-        target_policy_noise: float | None = None,
-        target_noise_clip: float | None = None,
-        proposals: str | None = None,
-        critic_layer_norm: bool | None = None,
-        demo_batch_fraction: float | None = None,
-        net: str | None = None,
-        net_arch: Sequence[int] | None = None,
-        n_critics: int | None = None,
-        precision: str | None = None,
-        diagnostics_every: int | None = None,
-        augmentation_pad: int | None = None,
+    def __init__(  # the learner settings (koi_sb3.learners), then SB3's; None takes the preset's value
+        self, policy: str | type, env: GymEnv | str, demos: Sequence[Demonstration] = (), *, learner: str = "koi",
+        bc_weight_mode: str | None = None, bc_alpha: float | None = None, bc_loss_form: str | None = None,
+        bc_batch_size: int | None = None, bc_learning_rate: float | None = None, exploration_std: float | None = None,
+        target_policy_noise: float | None = None, target_noise_clip: float | None = None,
+        proposals: str | None = None, critic_layer_norm: bool | None = None, demo_batch_fraction: float | None = None,
+        net: str | None = None, net_arch: Sequence[int] | None = None, n_critics: int | None = None,
+        precision: str | None = None, diagnostics_every: int | None = None, augmentation_pad: int | None = None,
         torch_threads: int | None = None,
-        success_bonus: float = 0.0,
-        reward_info_key: str | None = REWARD_INFO_KEY,
+        success_bonus: float = 0.0, reward_info_key: str | None = REWARD_INFO_KEY,
         learned_reward: LearnedOTReward | None = None,
-        learning_rate: float | Schedule | None = None,
-        buffer_size: int | None = None,
-        learning_starts: int | None = None,
-        batch_size: int | None = None,
-        tau: float | None = None,
-        gamma: float | None = None,
-        train_freq: int | tuple[int, str] | None = None,
-        gradient_steps: int | None = None,
-        n_steps: int | None = None,
-        action_noise: ActionNoise | None = None,
-        policy_kwargs: dict[str, Any] | None = None,
-        tensorboard_log: str | None = None,
-        verbose: int = 0,
+        learning_rate: float | Schedule | None = None, buffer_size: int | None = None,
+        learning_starts: int | None = None, batch_size: int | None = None, tau: float | None = None,
+        gamma: float | None = None, train_freq: int | tuple[int, str] | None = None,
+        gradient_steps: int | None = None, n_steps: int | None = None, action_noise: ActionNoise | None = None,
+        policy_kwargs: dict[str, Any] | None = None, tensorboard_log: str | None = None, verbose: int = 0,
         seed: int | None = None,
-        device: th.device | str | None = None,
-        _init_setup_model: bool = True,
+        device: th.device | str | None = None, _init_setup_model: bool = True,
     ) -> None:
         given = {k: v for k, v in locals().items() if k in _OWN_SETTINGS or k in _SB3_SETTINGS}
         # SB3 also takes a learning-rate schedule, a (frequency, unit) train_freq and a torch.device.
@@ -205,30 +162,22 @@ class KOIDDPG(DDPG):
                 raise ValueError("`demo_batch_fraction` > 0 needs the reward wrapper's demo rewards; a learned "
                                  "reward (pixels) has none: set it to 0")
             reward_info_key = None
-        network = policy_kwargs_for(settings["net"], settings["net_arch"], settings["n_critics"],
-                                    critic_layer_norm=settings["critic_layer_norm"])
-        policy_kwargs = {**network, **(policy_kwargs or {})}
-        if policy_kwargs.get("optimizer_class", th.optim.Adam) is th.optim.Adam:
-            # Adam's fused kernel: the same update, 2.5x (256-unit layers) to 5x (1024) faster on a CPU.
-            policy_kwargs["optimizer_kwargs"] = {"fused": True, **policy_kwargs.get("optimizer_kwargs", {})}
         super().__init__(
             policy, env, **{name: settings[name] for name in _SB3_SETTINGS if name != "n_steps"},
             action_noise=action_noise, replay_buffer_class=EpisodeRewardReplayBuffer,
             replay_buffer_kwargs={"n_steps": settings["n_steps"], "gamma": settings["gamma"],
                                   "info_key": reward_info_key, "success_bonus": success_bonus},
-            policy_kwargs=policy_kwargs, tensorboard_log=tensorboard_log, verbose=verbose, seed=seed,
-            _init_setup_model=False,
+            policy_kwargs=_network_kwargs(settings, policy_kwargs), tensorboard_log=tensorboard_log,
+            verbose=verbose, seed=seed, _init_setup_model=False,
         )
         self.learner, self.learner_settings = learner, settings
         for name in _OWN_SETTINGS:
             setattr(self, name, settings[name])  # `proposals` becomes the component below
         self.actor_noise_std = self.exploration_std
-        # DDPG's __init__ sets both to 0 (no smoothing); TD3's train() reads them (set above from the preset).
         self._next_diagnostics = self.diagnostics_every
         self.proposals = BCProposals(settings["proposals"])
         self.learned_reward = learned_reward
-        self._demo_transitions: ReplayBufferSamples | None = None
-        self._demo_transitions_scale: float | None = None
+        self._demo_transitions, self._demo_transitions_scale = None, None
         self._pending_demos = list(demos)
         if _init_setup_model:
             self._setup_model()
@@ -236,117 +185,20 @@ class KOIDDPG(DDPG):
     # ---- model set-up, saving -----------------------------------------------------------------
 
     def _setup_model(self) -> None:
-        normalizer = getattr(self, "_vec_normalize_env", None)
-        if normalizer is not None and normalizer.norm_reward:
-            # Its return statistics would come from the wrapper's per-step placeholders (0), and
-            # the OT rewards written at the episode's end would be divided by their tiny std.
-            raise ValueError("KOIDDPG cannot learn from VecNormalize(norm_reward=True): the OT rewards arrive at "
-                             "the episode's end, after VecNormalize has seen only 0 placeholders; use "
-                             "VecNormalize(env, norm_reward=False) (observation normalisation works)")
-        # The n-step returns are the episode-reward buffer's (replay_buffer_kwargs); SB3 reads a model's
-        # n_steps > 1 in _setup_model as a request for its own n-step buffer, so it sees 1 there.
-        n_steps = self.replay_buffer_kwargs["n_steps"]
-        self.n_steps = 1
-        self._migrate_saved_learner()
-        self.pixels = is_pixel_space(self.observation_space)
-        if self.pixels and self.replay_buffer_class is EpisodeRewardReplayBuffer:
-            self.replay_buffer_class = FrameStackReplayBuffer
+        migrate_saved_learner(self)
         super()._setup_model()
-        self.n_steps = n_steps
         self.resolved_precision = resolve_precision(self.precision, self.device)
         threads = resolve_torch_threads(self.torch_threads, self.pixels)
         if threads is not None and self.device.type == "cpu":
             th.set_num_threads(threads)
-        if not isinstance(self.action_space, spaces.Box):
-            raise ValueError(f"KOIDDPG needs a Box action space, got {self.action_space}")
         if self.action_noise is None and self.exploration_std > 0:
-            dim = int(np.prod(self.action_space.shape))
+            dim = self.demo_actions.shape[1]
             self.action_noise = NormalActionNoise(np.zeros(dim), self.exploration_std * np.ones(dim))
-        # The frozen BC actor for the Q-filter; a copy of the actor until pretrain_bc runs.
+        # The frozen BC actor for the Q-filter and the proposals; a copy of the actor until pretrain_bc runs.
         self.bc_actor = copy.deepcopy(self.actor)
         self.bc_actor.requires_grad_(False)
         self.bc_actor.set_training_mode(False)
-        obs_dim = spaces.flatdim(self.observation_space)
-        act_dim = int(np.prod(self.action_space.shape))
-        self.demo_observations = th.zeros((0, obs_dim), device=self.device)
-        self.demo_states = th.zeros((0, obs_dim), device=self.device)  # every state, the last ones too
-        self.demo_actions = th.zeros((0, act_dim), device=self.device)
         self.proposals.attach(self.buffer_size, self.n_envs)
-        self.ot_episode_rewards: deque[float] = deque(maxlen=100)
-        self.chosen_demos: deque[int] = deque(maxlen=100)
-        pending = getattr(self, "_pending_demos", [])
-        if pending:
-            self.set_demos(pending)
-        self._pending_demos = []
-        self._shared_scale: float | None = None
-        self._share_reward_scale()  # a loaded model's saved scale reaches a fresh env and buffer
-        if getattr(self, "learned_reward", None) is not None:
-            self.set_learned_reward(self.learned_reward)
-
-    def _migrate_saved_learner(self) -> None:
-        """A model saved before proposals were one component (``bc_proposals`` and its margin settings) loads
-        with the same proposals and margin, and the preset's values for settings it did not have."""
-        saved = self.__dict__
-        if "bc_proposals" not in saved:
-            return
-        margin = saved.pop("proposal_margin", 0.0)
-        if not saved.pop("bc_proposals"):
-            mode = "off"
-        elif margin != "calibrated":
-            mode = "ibrl"
-        else:
-            mode = "calibrated" if saved.get("margin_probes") == "pure" else "calibrated-mixed"
-        self.proposals = BCProposals(mode)  # type: ignore[arg-type]
-        self.proposals.margin = float(saved.get("margin", 0.0 if margin == "calibrated" else margin))
-        self.proposals.record = dict(saved.get("margin_record", {}))
-        defaults = learner_settings(getattr(self, "learner", "koi"))
-        for name in _OWN_SETTINGS:
-            if name not in saved:
-                setattr(self, name, defaults[name])
-
-    def set_learned_reward(self, reward: LearnedOTReward | None) -> None:
-        """Compute rewards with ``reward`` from now on (a loaded model needs it set again: it is not saved)."""
-        self.learned_reward = reward
-        if reward is None:
-            return
-        self.replay_buffer_kwargs["info_key"] = None
-        if isinstance(getattr(self, "replay_buffer", None), EpisodeRewardReplayBuffer):
-            self.replay_buffer.info_key = None  # type: ignore[union-attr]
-        saved = self._reward_scale()
-        if saved is not None and reward.scaler.scale is None:
-            reward.scaler.scale = saved
-        reward.attach(self.policy, self.num_timesteps)
-
-    def _excluded_save_params(self) -> list[str]:
-        # Demos and the BC actor travel as torch state (below), never inside the pickled data.
-        return [*super()._excluded_save_params(), "bc_actor", "demo_observations", "demo_actions", "demo_states",
-                "learned_reward", "_pending_demos", "ot_episode_rewards", "chosen_demos", "_demo_transitions",
-                "_demo_transitions_scale", "_shared_scale"]
-
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts, variables = super()._get_torch_save_params()
-        return [*state_dicts, "bc_actor"], [*variables, "demo_observations", "demo_actions", "demo_states"]
-
-    def set_demos(self, demos: Sequence[Demonstration]) -> None:
-        """Use these demonstrations' (observation, action) pairs for BC and the regulariser."""
-        assert isinstance(self.action_space, spaces.Box)
-        observations, actions = [], []
-        for k, demo in enumerate(demos):
-            obs = np.asarray(demo.observations[:-1], dtype=np.float32).reshape(demo.num_steps, -1)
-            if obs.shape[1] != self.demo_observations.shape[1]:
-                raise ValueError(f"demo {k} observations have {obs.shape[1]} values, the policy expects "
-                                 f"{self.demo_observations.shape[1]}")
-            act = np.clip(np.asarray(demo.actions, dtype=np.float32), self.action_space.low, self.action_space.high)
-            if act.shape[1] != self.demo_actions.shape[1]:
-                raise ValueError(f"demo {k} actions have {act.shape[1]} values, the action space has "
-                                 f"{self.demo_actions.shape[1]}")
-            observations.append(obs)
-            actions.append(self.policy.scale_action(act))
-        self.demo_observations = th.as_tensor(np.concatenate(observations), device=self.device)
-        self.demo_states = th.as_tensor(np.concatenate([np.asarray(d.observations, dtype=np.float32).reshape(
-            d.num_states, -1) for d in demos]), device=self.device)
-        self._demo_transitions = None
-        self.demo_actions = th.as_tensor(np.concatenate(actions), dtype=th.float32, device=self.device)
 
     # ---- behaviour cloning ----------------------------------------------------------------------
 
@@ -354,12 +206,10 @@ class KOIDDPG(DDPG):
                     progress_bar: bool = False) -> list[float]:
         """Fit the actor to the demos with an MSE loss (the paper's L_BC); returns the loss of every step.
 
-        ``batch_size`` and ``learning_rate`` default to the learner's ``bc_batch_size`` and
-        ``bc_learning_rate``. Afterwards the actor target equals the actor and the frozen BC actor
-        (used by the Q-filter and the proposals) is this policy. The loss goes to the logger as
-        ``bc/loss`` every 100 steps: the one given with ``set_logger``, else SB3's own for the
-        model's ``verbose`` and ``tensorboard_log`` (``verbose=1`` prints it). ``progress_bar``: a
-        rich progress bar on a terminal; elsewhere (a log file, CI) a line every tenth of the steps.
+        ``batch_size`` and ``learning_rate`` default to ``bc_batch_size`` and ``bc_learning_rate``. Afterwards
+        the actor target and the frozen BC actor are this policy. ``bc/loss`` goes to the logger every 100
+        steps (``set_logger``'s, else SB3's for ``verbose``); ``progress_bar``: a rich bar on a terminal, else
+        a line every tenth of the steps.
         """
         batch_size = self.bc_batch_size if batch_size is None else batch_size
         learning_rate = self.bc_learning_rate if learning_rate is None else learning_rate
@@ -414,41 +264,19 @@ class KOIDDPG(DDPG):
         optimizer.step()
         return loss.item()
 
-    def demo_mse(self) -> float:
-        """Mean squared error of the actor on the demos' (scaled) actions."""
-        with th.no_grad():
-            predictions = th.cat([self.actor(self._structured(self.demo_observations[start:start + 256]))
-                                  for start in range(0, len(self.demo_observations), 256)])
-            return float(F.mse_loss(predictions, self.demo_actions))
-
     # ---- the actor loss ---------------------------------------------------------------------------
 
     def _autocast(self) -> Any:
         """bf16 autocast for forward passes when ``resolved_precision`` is bf16 (a no-op context otherwise)."""
         return autocast(self.device, getattr(self, "resolved_precision", "fp32"))
 
-    def _structured(self, flat: th.Tensor) -> Any:
-        """Flattened observation rows (demos are kept so) in the observation space's shape (a dict for Dict)."""
-        return unflatten_observations(flat, self.observation_space)
-
-    def _augment(self, observations: Any) -> Any:
-        """DrQ's random shift of the images in a batch (pixels only)."""
-        if not self.pixels or self.augmentation_pad == 0:
-            return observations
-        if isinstance(observations, dict):
-            return {**observations, PIXELS_KEY: random_shift(observations[PIXELS_KEY], self.augmentation_pad)}
-        return random_shift(observations, self.augmentation_pad)
-
     def _q(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """``min`` over the Q heads (the public code's actor and Q-filter use the min), ``(B, 1)``."""
         return th.cat(self.critic(observations, actions), dim=1).min(dim=1, keepdim=True).values.float()
 
     def _q_of_both(self, observations: Any, first: th.Tensor, second: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """:meth:`_q` at two actions for each state, ``((B, 1), (B, 1))``, in one critic pass.
-
-        The two batches go through the critic stacked, ``(2B, ...)``: when acting (B = 1) the per-layer
-        overhead is most of a pass. Pixels keep two passes (the encoder's memo is per batch).
-        """
+        """:meth:`_q` at two actions per state, ``((B, 1), (B, 1))``: one critic pass on the stacked ``(2B, ...)``
+        batch (when acting, B = 1, the per-layer overhead is most of a pass); two passes for pixels."""
         if self.pixels:
             return self._q(observations, first), self._q(observations, second)
         if isinstance(observations, dict):
@@ -562,22 +390,6 @@ class KOIDDPG(DDPG):
         return self.proposals.choose(observations, actions, self.bc_actor(observations), self._q_of_both,
                                      self._episode_num)
 
-    def predict(self, observation: np.ndarray | dict[str, np.ndarray], state: tuple[np.ndarray, ...] | None = None,
-                episode_start: np.ndarray | None = None,
-                deterministic: bool = False) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """SB3's ``predict``; with proposals the action is :meth:`select_actions`' (exploration noise, when
-        learning, is added to it)."""
-        if not self.proposals.enabled:
-            return super().predict(observation, state, episode_start, deterministic)
-        policy: Any = self.policy
-        # SB3's policy.predict does the observation and action plumbing around `_predict`; an
-        # instance attribute shadows the method for this one call.
-        policy._predict = lambda observations, deterministic=False: self.select_actions(observations)
-        try:
-            return policy.predict(observation, state, episode_start, deterministic)
-        finally:
-            del policy._predict
-
     # ---- updates ------------------------------------------------------------------------------------
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
@@ -602,12 +414,6 @@ class KOIDDPG(DDPG):
             self.logger.record("train/actor_loss", np.mean(actor_losses))
             for key in sorted({key for stats in stats_log for key in stats}):
                 self.logger.record(f"train/{key}", np.mean([s[key] for s in stats_log if key in s]))
-
-    def _reusing_encodings(self) -> Any:
-        """Pixels: encode each batch once per update (:meth:`koi_sb3.encoders.DrQEncoder.reuse_outputs`)."""
-        if isinstance(self.policy, DrQPolicy):
-            return self.policy.encoder.reuse_outputs()
-        return contextlib.nullcontext()
 
     def _update(self, batch_size: int, actor_losses: list[float], critic_losses: list[float],
                 stats_log: list[dict[str, float]]) -> None:
@@ -645,126 +451,11 @@ class KOIDDPG(DDPG):
         polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
         polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
 
-    def _training_batch(self, batch_size: int) -> tuple[ReplayBufferSamples, th.Tensor | None]:
-        """An update's batch (replay rows, then ``demo_batch_fraction`` of demo rows; pixels shifted) and its
-        ``pi_bc(s)`` for the Q-filter where known."""
-        assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
-        demo_data = self._demo_batch(batch_size)
-        replay_rows = batch_size - (0 if demo_data is None else demo_data.observations.shape[0])
-        rows, env_indices = self.replay_buffer.sample_slots(replay_rows)
-        replay_data = self.replay_buffer.samples_at(rows, env_indices, env=self._vec_normalize_env)
-        bc_actions = self._bc_actions_at(rows, env_indices)
-        if demo_data is not None:
-            replay_data = concatenate_samples(replay_data, demo_data)
-            if bc_actions is not None:
-                with th.no_grad():
-                    bc_actions = th.cat([bc_actions, self.bc_actor(demo_data.observations)])
-        if self.pixels:
-            replay_data = replay_data._replace(observations=self._augment(replay_data.observations),
-                                               next_observations=self._augment(replay_data.next_observations))
-        return replay_data, bc_actions
-
     def diagnostics(self, episodes: int = 10) -> dict[str, float]:
         """What the critic believes against what happened (:func:`koi_sb3.diagnostics.critic_diagnostics`)."""
         return critic_diagnostics(self, episodes)
 
-    # ---- the run's reward scale -----------------------------------------------------------------------
-
-    def run_reward_scale(self) -> float | None:
-        """The run's OT reward scale (fixed by its first episode), or None before the first has ended."""
-        return self._reward_scale()
-
-    def _reward_scale(self) -> float | None:
-        """The run's OT reward scale: the replay buffer's, else the (first) env wrapper's, else a loaded one."""
-        buffer = getattr(self, "replay_buffer", None)
-        if isinstance(buffer, EpisodeRewardReplayBuffer) and buffer.reward_scale is not None:
-            return buffer.reward_scale
-        try:
-            scaler = self.get_env().get_attr("scaler", [0])[0]  # type: ignore[union-attr]
-        except (AttributeError, IndexError):
-            scaler = None
-        if scaler is not None and scaler.scale is not None:
-            return float(scaler.scale)
-        return getattr(self, "reward_scale", None)
-
-    def _share_reward_scale(self) -> None:
-        """Give every env wrapper the run's reward scale (the buffer's, or the one saved with the model)."""
-        buffer = getattr(self, "replay_buffer", None)
-        saved = getattr(self, "reward_scale", None)
-        if isinstance(buffer, EpisodeRewardReplayBuffer) and buffer.reward_scale is None and saved is not None:
-            buffer.reward_scale = saved
-        scale = buffer.reward_scale if isinstance(buffer, EpisodeRewardReplayBuffer) else saved
-        env = self.get_env()
-        if scale is None or env is None or scale == getattr(self, "_shared_scale", None):
-            return
-        try:
-            env.env_method("set_reward_scale", scale)
-        except AttributeError:
-            return  # not a KOIRewardWrapper env
-        self._shared_scale = scale
-
-    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
-        """SB3's save; the run's OT reward scale travels with the model (``reward_scale``)."""
-        self.reward_scale = self._reward_scale()
-        super().save(path, exclude, include)
-
-    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
-        super().set_env(env, force_reset)
-        self._shared_scale = None
-        self._share_reward_scale()
-
     # ---- demo rows and pi_bc(s) of replay rows -----------------------------------------------------
-
-    def _demo_batch(self, batch_size: int) -> ReplayBufferSamples | None:
-        """``round(batch_size * demo_batch_fraction)`` demo transitions with n-step returns, or None."""
-        count = round(batch_size * self.demo_batch_fraction)
-        if count == 0 or len(self.demo_states) == 0:
-            return None
-        scale = self._reward_scale()
-        if scale is None:
-            return None
-        if self._demo_transitions is None or self._demo_transitions_scale != scale:
-            env = self.get_env()
-            assert env is not None
-            self._demo_transitions = demo_transitions(
-                env.env_method("demo_rewards", indices=[0])[0], self.demo_states, self.demo_actions, self.n_steps,
-                self.gamma, self.replay_buffer_kwargs.get("success_bonus", 0.0), self.device)
-            self._demo_transitions_scale = scale
-        return sample_rows(self._demo_transitions, count, self.device)
-
-    def _bc_actions_at(self, rows: np.ndarray, env_indices: np.ndarray) -> th.Tensor | None:
-        """``pi_bc(s)`` of sampled slots for the Q-filter, each slot's computed once (pi_bc is frozen).
-
-        None (computed per batch instead) when the Q-filter is off, or when VecNormalize
-        normalises observations with statistics that keep changing.
-        """
-        if self.bc_weight_mode != "qfilter" or self._vec_normalize_env is not None:
-            return None
-        assert isinstance(self.replay_buffer, EpisodeRewardReplayBuffer)
-
-        def bc_actions_of(observations: Any) -> np.ndarray:
-            with th.no_grad():
-                return self.bc_actor(self._observations_tensor(observations)).cpu().numpy()
-
-        return th.as_tensor(self.replay_buffer.cached_actions(rows, env_indices, bc_actions_of), device=self.device)
-
-    def _observations_tensor(self, observations: Any) -> Any:
-        """Stored observations (an array, or a dict of them) as tensors on the model's device."""
-        return obs_as_tensor(observations, self.device)
-
-    def _forget_bc_actions(self) -> None:
-        buffer = getattr(self, "replay_buffer", None)
-        if isinstance(buffer, EpisodeRewardReplayBuffer):
-            buffer.clear_cached_actions()
-
-    def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
-        super().load_replay_buffer(path, truncate_last_traj)
-        self._forget_bc_actions()  # the stored pi_bc actions may come from another BC actor
-
-    def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True,
-                       device: th.device | str = "auto") -> None:
-        super().set_parameters(load_path_or_dict, exact_match, device)
-        self._forget_bc_actions()
 
     # ---- rollouts ---------------------------------------------------------------------------------
 
@@ -775,14 +466,6 @@ class KOIDDPG(DDPG):
             return super()._sample_action(0, action_noise, n_envs)  # the (BC) policy acts from the first step
         finally:
             self.proposals.acting = False
-
-    def _setup_learn(self, total_timesteps: int, callback: MaybeCallback = None, reset_num_timesteps: bool = True,
-                     tb_log_name: str = "run", progress_bar: bool = False) -> tuple[int, Any]:
-        envs_will_reset = reset_num_timesteps or self._last_obs is None
-        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        if envs_will_reset and isinstance(self.replay_buffer, EpisodeRewardReplayBuffer):
-            self.replay_buffer.discard_open_episodes()
-        return result
 
     def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray,
                           dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
@@ -796,30 +479,6 @@ class KOIDDPG(DDPG):
             if self.proposals.calibrated and self.num_timesteps > self.learning_starts:
                 self.proposals.calibrate(self)
 
-    def _reward_finished_episodes(self, replay_buffer: EpisodeRewardReplayBuffer) -> None:
-        """Write the learned OT rewards of the episodes that have just ended (``learned_reward``)."""
-        reward = self.learned_reward
-        assert reward is not None
-        reward.maybe_refresh(self.policy, self.num_timesteps)
-        for episode in replay_buffer.pop_finished_episodes():
-            columns = np.full(len(episode.rows), episode.env_index)
-            reached = self._observations_tensor(replay_buffer.next_observations_at(episode.rows, columns))
-            payload = reward.episode_rewards(reached)
-            if replay_buffer.reward_scale is None:
-                replay_buffer.reward_scale = payload["scale"]
-            replay_buffer.write_episode_rewards(episode, payload["rewards"])
-            self.ot_episode_rewards.append(float(np.sum(payload["rewards"])))
-            self.chosen_demos.append(int(payload.get("demo_index", 0)))
-
-    def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
-        super()._update_info_buffer(infos, dones)
-        key = self.replay_buffer_kwargs.get("info_key")
-        for index, info in enumerate(infos):
-            if key and (dones is None or dones[index]) and key in info:
-                payload: EpisodeRewards = info[key]
-                self.ot_episode_rewards.append(float(np.sum(payload["rewards"])))
-                self.chosen_demos.append(int(payload.get("demo_index", 0)))
-
     def dump_logs(self) -> None:
         if self.ot_episode_rewards:
             self.logger.record("rollout/ot_reward_mean", float(np.mean(self.ot_episode_rewards)))
@@ -828,13 +487,6 @@ class KOIDDPG(DDPG):
             self.logger.record(f"proposals/{key}", value)
         super().dump_logs()
 
-    def learn(self: SelfKOIDDPG, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 4,
-              tb_log_name: str = "KOIDDPG", reset_num_timesteps: bool = True,
-              progress_bar: bool = False) -> SelfKOIDDPG:
-        return super().learn(total_timesteps=total_timesteps, callback=callback, log_interval=log_interval,
-                             tb_log_name=tb_log_name, reset_num_timesteps=reset_num_timesteps,
-                             progress_bar=progress_bar)
-
 
 # KOIDDPG's own preset settings, kept as attributes of the same name (the SB3 ones are SB3's).
 _OWN_SETTINGS = ("bc_weight_mode", "bc_alpha", "bc_loss_form", "bc_batch_size", "bc_learning_rate", "exploration_std",
@@ -842,7 +494,40 @@ _OWN_SETTINGS = ("bc_weight_mode", "bc_alpha", "bc_loss_form", "bc_batch_size", 
                  "net", "net_arch", "n_critics", "precision", "diagnostics_every", "augmentation_pad", "torch_threads")
 
 
+def _network_kwargs(settings: dict[str, Any], policy_kwargs: dict[str, Any] | None) -> dict[str, Any]:
+    """SB3 ``policy_kwargs``: the preset's network with the given ones over it, Adam on its fused kernel (the same
+    update, 2.5x to 5x faster on a CPU) unless they name another optimizer."""
+    network = policy_kwargs_for(settings["net"], settings["net_arch"], settings["n_critics"],
+                                critic_layer_norm=settings["critic_layer_norm"])
+    kwargs = {**network, **(policy_kwargs or {})}
+    if kwargs.get("optimizer_class", th.optim.Adam) is th.optim.Adam:
+        kwargs["optimizer_kwargs"] = {"fused": True, **kwargs.get("optimizer_kwargs", {})}
+    return kwargs
+
+
 def _is_pixel_env(env: GymEnv | str, policy: str | type) -> bool:
     """Whether the learner sees pixels: the env's observations (or, for an env id, the policy's name)."""
     space = getattr(env, "observation_space", None)
     return is_pixel_space(space) if space is not None else policy in ("CnnPolicy", "MultiInputPolicy")
+
+
+def migrate_saved_learner(model: KOIDDPG) -> None:
+    """A ``model`` loaded from a file saved before proposals were one component (``bc_proposals`` and its margin
+    settings) gets the same proposals and margin, and the preset's values for settings it did not have."""
+    saved = model.__dict__
+    if "bc_proposals" not in saved:
+        return
+    margin = saved.pop("proposal_margin", 0.0)
+    if not saved.pop("bc_proposals"):
+        mode = "off"
+    elif margin != "calibrated":
+        mode = "ibrl"
+    else:
+        mode = "calibrated" if saved.get("margin_probes") == "pure" else "calibrated-mixed"
+    model.proposals = BCProposals(mode)  # type: ignore[arg-type]
+    model.proposals.margin = float(saved.get("margin", 0.0 if margin == "calibrated" else margin))
+    model.proposals.record = dict(saved.get("margin_record", {}))
+    defaults = learner_settings(getattr(model, "learner", "koi"))
+    for name in _OWN_SETTINGS:
+        if name not in saved:
+            setattr(model, name, defaults[name])

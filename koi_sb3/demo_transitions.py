@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
-__all__ = ["demo_transitions", "sample_rows"]
+__all__ = ["concatenate_samples", "demo_transitions", "sample_rows"]
 
 
 def demo_transitions(rewards_per_demo: Sequence[np.ndarray], demo_states: th.Tensor, demo_actions: th.Tensor,
@@ -56,3 +57,9 @@ def sample_rows(transitions: ReplayBufferSamples, count: int, device: th.device 
     index = th.randint(transitions.observations.shape[0], (count,), device=device)
     fields = (None if field is None else field[index] for field in transitions)
     return ReplayBufferSamples(*fields)  # type: ignore[arg-type]
+
+
+def concatenate_samples(first: ReplayBufferSamples, second: ReplayBufferSamples) -> ReplayBufferSamples:
+    """Two batches of transitions as one, row-wise (fields that are None in either stay None)."""
+    fields: Any = (None if a is None or b is None else th.cat([a, b]) for a, b in zip(first, second, strict=True))
+    return ReplayBufferSamples(*fields)
