@@ -11,7 +11,7 @@ preset given with --marginal, and reports per reward:
 * AUC: the chance that a random successful episode scores above a random failed one
   (0.5 = the reward cannot tell them apart, 1.0 = it always ranks success first).
 
-    python benchmarks/reward_separation.py RUN_DIR [RUN_DIR ...] --episodes 60 --noise 0.2 [--marginal held-goal]
+    python benchmarks/reward_separation.py RUN_DIR [RUN_DIR ...] --episodes 60 --noise 0.2 [--marginal paper]
 
 Results: docs/results/NAME.json with the machine; a table printed last.
 """

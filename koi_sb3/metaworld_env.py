@@ -147,16 +147,8 @@ class RandomVariation(gym.Wrapper[Any, Any, Any, Any]):
 
 
 def make_metaworld_env(
-    task: str,
-    seed: int = 0,
-    *,
-    max_steps: int = 150,
-    render: bool = False,
-    image_size: int = 84,
-    camera: str = "corner2",
-    task_variation: int | None = 0,
-    action_repeat: int = 1,
-    variation_seed: int | None = None,
+    task: str, seed: int = 0, *, max_steps: int = 150, render: bool = False, image_size: int = 84,
+    camera: str = "corner2", task_variation: int | None = 0, action_repeat: int = 1, variation_seed: int | None = None,
     cycle_variations: bool = False,
 ) -> gym.Env[Any, Any]:
     """A Meta-World MT1 env with 39-value state observations.
@@ -196,10 +188,7 @@ def make_metaworld_env(
         # Shadows and multisampling are most of the CPU render cost (about 110 ms -> 15 ms a frame).
         unwrapped.model.vis.quality.shadowsize = 0
         unwrapped.model.vis.quality.offsamples = 0
-    selector: Any = env
-    while not isinstance(selector, RandomTaskSelectWrapper):
-        selector = selector.env
-    selector.toggle_sample_tasks_on_reset(False)
+    selector = _task_selector(env, RandomTaskSelectWrapper)
     if task_variation is None:
         env = RandomVariation(env, selector.tasks, seed if variation_seed is None else variation_seed,
                               cycle=cycle_variations)
@@ -210,6 +199,15 @@ def make_metaworld_env(
     if action_repeat > 1:
         env = ActionRepeat(env, action_repeat)
     return MetaWorldAdapter(env)
+
+
+def _task_selector(env: gym.Env[Any, Any], wrapper: Any) -> Any:
+    """MT1's task-selecting wrapper inside ``env``, with its own sampling at reset turned off (ours does it)."""
+    selector: Any = env
+    while not isinstance(selector, wrapper):
+        selector = selector.env
+    selector.toggle_sample_tasks_on_reset(False)
+    return selector
 
 
 def record_expert_demo(

@@ -355,27 +355,35 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], *, resume: bool 
             final = record_evaluation(model, eval_env, config.eval_episodes, config.steps, evaluations, on_result)
             return TrainResult(run_dir, write_final_model(model, run_dir), final, interrupted=False)
 
-        callbacks: list[BaseCallback] = [
-            PeriodicEvaluation(eval_env, config.eval_every, config.eval_episodes, evaluations, on_result),
-            Checkpointer(run_dir, config.checkpoint_every, keep=config.keep_checkpoints)]
-        if progress is not None:
-            progress.start(config.steps, model.num_timesteps)
-            callbacks.append(ProgressCallback(progress))
-        try:
-            if config.steps > model.num_timesteps:
-                model.learn(config.steps - model.num_timesteps, callback=CallbackList(callbacks),
-                            reset_num_timesteps=False, log_interval=4)
-        except KeyboardInterrupt:
-            save_checkpoint(model, run_dir)
-            return TrainResult(run_dir, None, None, interrupted=True)
-        last = last_evaluation(evaluations)
-        if model.num_timesteps % config.eval_every:  # the periodic evaluation did not land on the last step
-            last = record_evaluation(model, eval_env, config.eval_episodes, model.num_timesteps, evaluations, on_result)
+        return _fine_tune(config, run_dir, model, eval_env, progress)
+
+
+def _fine_tune(config: TrainConfig, run_dir: Path, model: KOIDDPG, eval_env: Callable[[], Any],
+               progress: Any) -> TrainResult:
+    """``model.learn`` to the step budget with evaluations and checkpoints, then the final evaluation and model."""
+    evaluations = run_dir / "evaluations.csv"
+    on_result = None if progress is None else progress.evaluated
+    callbacks: list[BaseCallback] = [
+        PeriodicEvaluation(eval_env, config.eval_every, config.eval_episodes, evaluations, on_result),
+        Checkpointer(run_dir, config.checkpoint_every, keep=config.keep_checkpoints)]
+    if progress is not None:
+        progress.start(config.steps, model.num_timesteps)
+        callbacks.append(ProgressCallback(progress))
+    try:
+        if config.steps > model.num_timesteps:
+            model.learn(config.steps - model.num_timesteps, callback=CallbackList(callbacks),
+                        reset_num_timesteps=False, log_interval=4)
+    except KeyboardInterrupt:
         save_checkpoint(model, run_dir)
-        if not config.keep_replay_buffer:
-            # The run is complete: nothing will resume it, and the buffer is most of its size on disk.
-            (run_dir / REPLAY_BUFFER).unlink(missing_ok=True)
-        return TrainResult(run_dir, write_final_model(model, run_dir), last, interrupted=False)
+        return TrainResult(run_dir, None, None, interrupted=True)
+    last = last_evaluation(evaluations)
+    if model.num_timesteps % config.eval_every:  # the periodic evaluation did not land on the last step
+        last = record_evaluation(model, eval_env, config.eval_episodes, model.num_timesteps, evaluations, on_result)
+    save_checkpoint(model, run_dir)
+    if not config.keep_replay_buffer:
+        # The run is complete: nothing will resume it, and the buffer is most of its size on disk.
+        (run_dir / REPLAY_BUFFER).unlink(missing_ok=True)
+    return TrainResult(run_dir, write_final_model(model, run_dir), last, interrupted=False)
 
 
 def _config_to_resume(run_dir: Path, steps: int | None) -> TrainConfig:

@@ -163,10 +163,10 @@ def test_reward_separation_scores_a_finished_run_with_its_own_and_rebuilt_key_st
                     "--eval-every", "200", "--eval-episodes", "1")
     assert result.exit_code == 0, result.output
     monkeypatch.syspath_prepend(str(SCRIPTS))
-    record = load_script("reward_separation").separation(run, 3, 0.2, "bc", ("public-code", "held-goal"))
+    record = load_script("reward_separation").separation(run, 3, 0.2, "bc", ("public-code", "paper"))
     assert record["episodes"] == 3 and 0.0 <= record["success_rate"] <= 1.0
     scores = [name for name, value in record.items() if isinstance(value, dict)]
-    assert scores == ["env return", "run's reward", "rot (uniform)", "marginal=public-code", "marginal=held-goal"]
+    assert scores == ["env return", "run's reward", "rot (uniform)", "marginal=public-code", "marginal=paper"]
     # the run's saved key states are the public code's marginal, so rebuilding them scores the same
     for side in ("mean_success", "mean_failure"):
         assert record["marginal=public-code"][side] == pytest.approx(record["run's reward"][side])

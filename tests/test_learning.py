@@ -8,8 +8,9 @@ from koi_sb3.pipeline import train
 
 @pytest.mark.slow
 def test_koi_fine_tuning_succeeds_on_drawer_open(tmp_path):
-    # On the demo's own variation, seed 1's BC start failed on drawer-open in docs/benchmarks.md; fine-tuning
-    # solved it by 2000 steps.
-    config = config_for_protocol("fixed-variation", task="drawer-open-v3", method="koi", steps=6000, seed=1)
+    # On the demo's own variation, seed 1's BC start fails on drawer-open; fine-tuning with IBRL's proposals and a
+    # linearly decaying BC weight (1,000 seed steps) solves it by 2,000 steps.
+    config = config_for_protocol("fixed-variation", task="drawer-open-v3", method="koi", steps=6000, seed=1,
+                                 learner="paper", proposals="ibrl", bc_weight_mode="linear", learning_starts=1000)
     result = train(config, tmp_path / "run")
     assert result.final_evaluation is not None and result.final_evaluation.success_rate == 1.0
