@@ -1,11 +1,20 @@
-"""The learning summaries and issue 11's criteria, from run directories as `koi-sb3 train` writes them."""
+"""The learning summaries, and the paper-task criteria of benchmarks/criteria.py, from run directories."""
 
+import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
 
-from koi_sb3.summary import criteria_table, judge_criteria, pool_records, summarise_runs
+from koi_sb3.summary import pool_records, summarise_runs
+
+_CRITERIA = Path(__file__).resolve().parents[1] / "benchmarks" / "criteria.py"
+_spec = importlib.util.spec_from_file_location("criteria", _CRITERIA)
+criteria = importlib.util.module_from_spec(_spec)
+sys.modules["criteria"] = criteria  # dataclasses look their module up by name
+_spec.loader.exec_module(criteria)
+criteria_table, judge_criteria = criteria.criteria_table, criteria.judge_criteria
 
 
 def write_run(root: Path, task: str, label: str, seed: int, success: list[float],
