@@ -46,8 +46,8 @@ def main() -> None:
     sys.path.insert(0, str(REPO))
     from stable_baselines3 import DDPG
 
-    from koi_sb3.algorithm import KOIDDPG
-    from koi_sb3.config import TrainConfig
+    from koi_sb3.learner.algorithm import KOIDDPG
+    from koi_sb3.runs.config import TrainConfig
 
     fields = len(dataclasses.fields(TrainConfig))
     ours = set(inspect.signature(KOIDDPG.__init__).parameters) - {"self"}

@@ -33,16 +33,17 @@ from typing import Any
 
 import numpy as np
 
-from koi_sb3.episode_rewards import EpisodeRewards
-from koi_sb3.precision import native_bf16
-from koi_sb3.run_dir import cpu_record, describe_cpu
+from koi_sb3.learner.precision import native_bf16
+from koi_sb3.ot.episode import EpisodeRewards
+from koi_sb3.runs.run_dir import cpu_record, describe_cpu
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
 
 
 def machine() -> str:
-    """This machine for a results file: architecture, cores, the CPU (:func:`koi_sb3.run_dir.describe_cpu`), Python."""
+    """This machine for a results file: architecture, cores, the CPU (:func:`koi_sb3.runs.run_dir.describe_cpu`),
+    Python."""
     cpu = describe_cpu(cpu_record())
     return f"{platform.machine()}, {os.cpu_count()} cores ({cpu}), Python {platform.python_version()}"
 
@@ -65,7 +66,7 @@ def reference_loop(agent: np.ndarray, experts: list[np.ndarray], weights: list[n
     """The public code's way: one cost matrix and one `ot.sinkhorn` call per demo, keep the best."""
     import ot
 
-    from koi_sb3.rewards import cosine_cost
+    from koi_sb3.ot.rewards import cosine_cost
 
     steps = len(agent)
     summed = []
@@ -77,7 +78,7 @@ def reference_loop(agent: np.ndarray, experts: list[np.ndarray], weights: list[n
 
 
 def ours(agent: np.ndarray, experts: list[np.ndarray], weights: list[np.ndarray]) -> np.ndarray:
-    from koi_sb3.rewards import best_demo_rewards
+    from koi_sb3.ot.rewards import best_demo_rewards
 
     return best_demo_rewards(agent, experts, weights).rewards
 
@@ -112,10 +113,10 @@ def bench_wrapper(episodes: int = 20, render: bool = False) -> dict[str, Any]:
     Also times the end-of-episode OT inside the wrapped episodes (cold caches included), so that
     the overhead can be read as that time over the bare episode's, which varies less than the ratio.
     """
-    from koi_sb3.features import Standardizer
+    from koi_sb3.envs.wrapper import KOIRewardWrapper
     from koi_sb3.keystates import InfoFlagSemantic, compute_key_states
-    from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
-    from koi_sb3.wrapper import KOIRewardWrapper
+    from koi_sb3.ot.features import Standardizer
+    from koi_sb3.suites.metaworld.env import make_metaworld_env, record_expert_demo
 
     demo = record_expert_demo("drawer-open-v3", render=False)
     assert demo is not None
@@ -166,7 +167,7 @@ from stable_baselines3 import DDPG
 from stable_baselines3.common.noise import NormalActionNoise
 import numpy as np
 from koi_sb3 import KOIDDPG, KOIRewardWrapper, Standardizer
-from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
+from koi_sb3.suites.metaworld.env import make_metaworld_env, record_expert_demo
 algorithm, steps, width = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 demo = record_expert_demo("drawer-open-v3", render=False)
 env = KOIRewardWrapper(make_metaworld_env("drawer-open-v3", max_steps=150), [demo],

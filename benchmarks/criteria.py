@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from koi_sb3.summary import pool_records
+from koi_sb3.runs.summary import pool_records
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 

@@ -2,7 +2,7 @@
 
     python benchmarks/diagnostics_window.py --after 10000 --through 40000 RUN_DIR [RUN_DIR ...] [--name NAME]
 
-Reads each run's ``logs/from_step_N/progress.csv`` files (``koi_sb3.plots.read_diagnostics``: one value per
+Reads each run's ``logs/from_step_N/progress.csv`` files (``koi_sb3.runs.plots.read_diagnostics``: one value per
 logged step) and prints a markdown table, one row per run: for each key (default: the calibrated margin's
 ``proposals/*`` records) the mean over the records logged at steps in ``(--after, --through]`` and, for the
 margin, the largest. With ``--name`` it also writes docs/results/NAME.json with the command. This is where
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from koi_sb3._files import atomic_write_text
-from koi_sb3.plots import DIAGNOSTIC_PANELS, read_diagnostics
+from koi_sb3.runs.plots import DIAGNOSTIC_PANELS, read_diagnostics
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 DEFAULT_KEYS = ("proposals/margin", "proposals/actor_share", "proposals/gap_actor", "proposals/gap_bc")

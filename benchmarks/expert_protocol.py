@@ -34,7 +34,7 @@ def expert_episodes(task: str, episodes: int, seed: int, hold_after: int = 5) ->
     """The scripted expert's full-length episodes on ``episodes`` random variations: success at some step, at
     the last step, and at the last step when held still from ``hold_after`` steps after its first success
     (what ``demo_length=full`` records where the expert drifts off), on the same variations."""
-    from koi_sb3.metaworld_env import import_metaworld, make_metaworld_env, run_expert_episode
+    from koi_sb3.suites.metaworld.env import import_metaworld, make_metaworld_env, run_expert_episode
 
     def run(hold: int | None) -> list[Any]:
         env = make_metaworld_env(task, max_steps=150, task_variation=None, action_repeat=2, variation_seed=seed)
@@ -57,10 +57,11 @@ def reward_preference(task: str, episodes: int, seed: int) -> dict[str, float]:
     fraction of variations where the expert's summed OT reward is the higher one.
     """
     from koi_sb3 import KOIRewardWrapper, compute_key_states
-    from koi_sb3.features import Featurizer, RelativeMetaWorldFeatures, Standardizer
     from koi_sb3.keystates import InfoFlagSemantic
-    from koi_sb3.metaworld_env import import_metaworld, make_metaworld_env, record_expert_demo
+    from koi_sb3.ot.features import Featurizer, Standardizer
     from koi_sb3.suites.metaworld import TASK_FLAGS
+    from koi_sb3.suites.metaworld.env import import_metaworld, make_metaworld_env, record_expert_demo
+    from koi_sb3.suites.metaworld.features import RelativeMetaWorldFeatures
 
     demo = record_expert_demo(task, 0, max_steps=150, render=True, action_repeat=2)
     assert demo is not None
@@ -91,7 +92,7 @@ def reward_preference(task: str, episodes: int, seed: int) -> dict[str, float]:
 
 
 def main() -> None:
-    from koi_sb3.metaworld_env import PAPER_TASKS, record_expert_demo
+    from koi_sb3.suites.metaworld.env import PAPER_TASKS, record_expert_demo
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=20)

@@ -36,7 +36,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from cost import machine, speed_flags  # noqa: E402
 
 from koi_sb3.choices import ObservationMode  # noqa: E402
-from koi_sb3.config import TrainConfig  # noqa: E402
+from koi_sb3.runs.config import TrainConfig  # noqa: E402
 from koi_sb3.suites import get_suite  # noqa: E402
 
 
@@ -58,9 +58,9 @@ def training(steps: int, learning_starts: int, device: str) -> dict[str, Any]:
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from koi_sb3.algorithm import KOIDDPG
-    from koi_sb3.metaworld_env import record_expert_demo
-    from koi_sb3.pipeline import build_learned_reward, key_states_for, observation_demos
+    from koi_sb3.learner.algorithm import KOIDDPG
+    from koi_sb3.runs.pipeline import build_learned_reward, key_states_for, observation_demos
+    from koi_sb3.suites.metaworld.env import record_expert_demo
 
     th.set_num_threads(1)
     config = TrainConfig(task="drawer-open-v3", obs="pixels", method="rot")
@@ -97,7 +97,7 @@ def fill_buffer(steps: int) -> dict[str, Any]:
     """Fill a frame-once buffer with ``steps`` transitions of 84x84 stacks; its bytes and this process's peak RSS."""
     from gymnasium import spaces
 
-    from koi_sb3.pixel_buffer import FrameStackReplayBuffer
+    from koi_sb3.learner.pixel_buffer import FrameStackReplayBuffer
 
     space = spaces.Box(0, 255, (9, 84, 84), dtype=np.uint8)
     buffer = FrameStackReplayBuffer(steps, space, spaces.Box(-1, 1, (4,)), info_key=None)

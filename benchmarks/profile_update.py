@@ -36,7 +36,7 @@ import torch as th  # noqa: E402
 from cost import machine, speed_flags, time_call  # noqa: E402 (benchmarks/ is the script's folder)
 from torch import nn  # noqa: E402
 
-from koi_sb3.precision import autocast  # noqa: E402
+from koi_sb3.learner.precision import autocast  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -77,8 +77,8 @@ def build(learner: str, width: int, precision: str) -> tuple[Any, Any, Any]:
     if learner == "train":
         return build_train_learner(width, precision)
     from koi_sb3 import KOIDDPG, KOIRewardWrapper
-    from koi_sb3.features import RelativeMetaWorldFeatures
-    from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
+    from koi_sb3.suites.metaworld.env import make_metaworld_env, record_expert_demo
+    from koi_sb3.suites.metaworld.features import RelativeMetaWorldFeatures
 
     demo = record_expert_demo("drawer-open-v3", render=False, action_repeat=2)
     assert demo is not None
@@ -95,8 +95,8 @@ def build_train_learner(width: int, precision: str) -> tuple[Any, Any, Any]:
     """The model of `koi-sb3 train --task drawer-open-v3 --set net_arch=[WIDTH,WIDTH]`, 1,000 seed steps."""
     import tempfile
 
-    from koi_sb3.config import TrainConfig
-    from koi_sb3.pipeline import build_model, build_reward_env, collect_demos, key_states_for, learner_env
+    from koi_sb3.runs.config import TrainConfig
+    from koi_sb3.runs.pipeline import build_model, build_reward_env, collect_demos, key_states_for, learner_env
 
     # learning_starts only decides when updates begin: 1,000 fill the buffer sooner than the preset's 6,000.
     config = TrainConfig(task="drawer-open-v3", seed=0,

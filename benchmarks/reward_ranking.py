@@ -30,7 +30,7 @@ TASKS = ("drawer-open-v3", "bin-picking-v3", "door-open-v3")
 def rollout(task: str, flag: str | None, move: bool, steps: int = 150) -> np.ndarray:
     from metaworld.policies import ENV_POLICY_MAP
 
-    from koi_sb3.metaworld_env import make_metaworld_env
+    from koi_sb3.suites.metaworld.env import make_metaworld_env
 
     expert_class: Any = ENV_POLICY_MAP[task]  # a concrete policy class; the map's type names the abstract base
     env, expert = make_metaworld_env(task, max_steps=steps), expert_class()
@@ -45,11 +45,11 @@ def rollout(task: str, flag: str | None, move: bool, steps: int = 150) -> np.nda
 
 
 def main() -> None:
-    from koi_sb3.features import Standardizer
     from koi_sb3.keystates import InfoFlagSemantic, compute_key_states
-    from koi_sb3.metaworld_env import record_expert_demo
-    from koi_sb3.rewards import ot_rewards
+    from koi_sb3.ot.features import Standardizer
+    from koi_sb3.ot.rewards import ot_rewards
     from koi_sb3.suites.metaworld import TASK_FLAGS
+    from koi_sb3.suites.metaworld.env import record_expert_demo
 
     rows: list[dict[str, Any]] = []
     for task in TASKS:

@@ -35,12 +35,12 @@ import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from cost import machine  # noqa: E402 (benchmarks/ is the script's folder)
 
-from koi_sb3.algorithm import KOIDDPG  # noqa: E402
 from koi_sb3.choices import MARGINAL_PRESETS, MarginalPreset  # noqa: E402
 from koi_sb3.demos import load_demos  # noqa: E402
 from koi_sb3.keystates import load_key_states  # noqa: E402
-from koi_sb3.pipeline import build_reward_env, key_states_for, learner_inputs, make_task_env  # noqa: E402
-from koi_sb3.run_dir import load_run_config  # noqa: E402
+from koi_sb3.learner.algorithm import KOIDDPG  # noqa: E402
+from koi_sb3.runs.pipeline import build_reward_env, key_states_for, learner_inputs, make_task_env  # noqa: E402
+from koi_sb3.runs.run_dir import load_run_config  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -27,10 +27,10 @@ from typing import Any
 for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
-from koi_sb3.config import TrainConfig, with_settings  # noqa: E402
-from koi_sb3.run_dir import cpu_record, describe_cpu  # noqa: E402
-from koi_sb3.summary import format_steps, report_steps_for  # noqa: E402
-from koi_sb3.sweep import RunOutcome, SweepRun, run_sweep  # noqa: E402
+from koi_sb3.runs.config import TrainConfig, with_settings  # noqa: E402
+from koi_sb3.runs.run_dir import cpu_record, describe_cpu  # noqa: E402
+from koi_sb3.runs.summary import format_steps, report_steps_for  # noqa: E402
+from koi_sb3.runs.sweep import RunOutcome, SweepRun, run_sweep  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -45,8 +45,8 @@ def parse_value(text: str) -> Any:
 
 def summarise(run_dirs: list[Path], report_steps: list[int]) -> list[dict[str, Any]]:
     """The summary records, grouping runs by task and their LABEL folder (METHOD or METHOD[VARIANT])."""
-    from koi_sb3.plots import read_run
-    from koi_sb3.summary import summarise_runs
+    from koi_sb3.runs.plots import read_run
+    from koi_sb3.runs.summary import summarise_runs
 
     groups: dict[tuple[str, str], list[Path]] = {}
     for run_dir in run_dirs:
@@ -126,7 +126,7 @@ def main() -> None:
 
 
 def report(run_dirs: list[Path], steps: int, name: str, overrides: dict[str, Any], wall: float) -> None:
-    from koi_sb3.plots import plot_learning_curves
+    from koi_sb3.runs.plots import plot_learning_curves
 
     report_steps = report_steps_for(steps)
     results = summarise(run_dirs, report_steps)

@@ -46,7 +46,7 @@ from pathlib import Path
 
 from cost import machine  # benchmarks/ is the script's folder
 
-from koi_sb3.precision import read_cpu_flags
+from koi_sb3.learner.precision import read_cpu_flags
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = {  # label: (torch threads, 0 for one per core; OMP_WAIT_POLICY, or None to leave it to the CLI)

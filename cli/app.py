@@ -24,9 +24,9 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from koi_sb3 import config as config_module
-from koi_sb3.config import TrainConfig, checked_field_value, config_for_protocol
-from koi_sb3.learners import LEARNER_SETTINGS
+from koi_sb3.runs import config as config_module
+from koi_sb3.learner.presets import LEARNER_SETTINGS
+from koi_sb3.runs.config import TrainConfig, checked_field_value, config_for_protocol
 
 # Known third-party warnings that say nothing about a user's run: gymnasium's passive checker on
 # Meta-World's observation bounds (its boxes are loose, by design), and Meta-World's experts on

@@ -26,7 +26,7 @@ from koi_sb3_cli.app import (
 from rich.markup import escape
 from rich.table import Table
 
-from koi_sb3.config import TrainConfig
+from koi_sb3.runs.config import TrainConfig
 
 # `collect`'s options, one alias each (the env options come from koi_sb3_cli.app).
 ExpertTask = Annotated[str | None, typer.Option("--task", help="A suite's task, e.g. drawer-open-v3 (its scripted "
@@ -130,8 +130,8 @@ def _demo_source(suite_name: str, policy: str | None, minari: str | None) -> str
 def _collect_hdf5(hdf5: Path, keys: tuple[str, ...], image_key: str | None, flip_images: bool, episodes: int,
                   out: Path, dry_run: bool) -> None:
     """`collect --hdf5`: robomimic-layout demos (LIBERO's human demos) into OUT/demos.npz."""
-    from koi_sb3.demo_sources import demos_from_robomimic
     from koi_sb3.demos import save_demos
+    from koi_sb3.envs.demo_sources import demos_from_robomimic
 
     if not keys:
         raise ValueError("--hdf5 needs --obs-keys: the observation keys to concatenate (e.g. "
@@ -156,8 +156,8 @@ def _make_folder(out: Path) -> None:
 
 
 def _policy_demos(config: TrainConfig, policy: str, episodes: int, all_episodes: bool, frames: bool) -> Any:
-    from koi_sb3.demo_sources import load_policy, record_policy_demos
-    from koi_sb3.pipeline import make_task_env
+    from koi_sb3.envs.demo_sources import load_policy, record_policy_demos
+    from koi_sb3.runs.pipeline import make_task_env
 
     if frames:
         config = replace(config, env_kwargs={**config.env_kwargs, "render_mode": "rgb_array"})
@@ -178,8 +178,8 @@ def _policy_demos(config: TrainConfig, policy: str, episodes: int, all_episodes:
 
 
 def _minari_demos(dataset: str, episodes: int | None, config: TrainConfig | None, all_episodes: bool) -> Any:
-    from koi_sb3.demo_sources import demos_from_minari
-    from koi_sb3.pipeline import make_task_env
+    from koi_sb3.envs.demo_sources import demos_from_minari
+    from koi_sb3.runs.pipeline import make_task_env
 
     environment = None if config is None else make_task_env(config)
     try:
@@ -214,8 +214,8 @@ def keystates(
     """Compute key states and the KOI marginal; save JSON, a contact sheet and a marginal plot beside DEMO."""
     from koi_sb3.demos import load_demos
     from koi_sb3.keystates import compute_key_states, key_states_path, save_key_states
-    from koi_sb3.pipeline import make_semantic_source, resolve_semantic
-    from koi_sb3.plots import plot_key_states
+    from koi_sb3.runs.pipeline import make_semantic_source, resolve_semantic
+    from koi_sb3.runs.plots import plot_key_states
     from koi_sb3.suites import get_suite
 
     suite_name, task_name = resolve_env(task, env, suite)

@@ -1,7 +1,7 @@
 """`koi-sb3`: collect demos, compute key states, train, evaluate and plot, on Meta-World or any gymnasium env.
 
-Each command parses options, builds a config and calls the library (koi_sb3.pipeline, koi_sb3.suites,
-koi_sb3.demo_sources); the commands are registered on :data:`app` here, in the order `--help` lists them.
+Each command parses options, builds a config and calls the library (koi_sb3.runs.pipeline, koi_sb3.suites,
+koi_sb3.envs.demo_sources); the commands are registered on :data:`app` here, in the order `--help` lists them.
 """
 
 from __future__ import annotations

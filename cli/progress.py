@@ -9,7 +9,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 
 class TrainingProgress:
-    """Implements the ``progress`` protocol of :func:`koi_sb3.pipeline.train`."""
+    """Implements the ``progress`` protocol of :func:`koi_sb3.runs.pipeline.train`."""
 
     def __init__(self, console: Console) -> None:
         self.console = console

@@ -30,8 +30,8 @@ def plot(
 ) -> None:
     """Learning curves: success rate (or return, for an env without success) against env steps, mean +- 1 std over
     seeds, one line per setting (the method, and the settings in which its runs differ)."""
-    from koi_sb3.plots import plot_learning_curves
-    from koi_sb3.run_dir import load_run_config
+    from koi_sb3.runs.plots import plot_learning_curves
+    from koi_sb3.runs.run_dir import load_run_config
 
     _, wanted = resolve_env(task, env, None, default_task=None)
     if wanted is not None:
@@ -57,7 +57,7 @@ def diagnose(
     """What the critic believed against what happened, over a run: a table and a figure (docs/training.md)."""
     import numpy as np
 
-    from koi_sb3.plots import DIAGNOSTIC_PANELS, plot_diagnostics
+    from koi_sb3.runs.plots import DIAGNOSTIC_PANELS, plot_diagnostics
 
     if not (run_dir / "logs").is_dir():
         raise FileNotFoundError(f"{run_dir} is not a run directory: it has no logs/ folder")
@@ -92,9 +92,9 @@ def reward(
 ) -> None:
     """The OT plan as a heatmap and the per-step rewards of ROLLOUT, KOI beside ROT."""
     from koi_sb3.demos import load_demos
-    from koi_sb3.features import Standardizer
     from koi_sb3.keystates import key_states_path, load_key_states
-    from koi_sb3.plots import plot_reward_comparison
+    from koi_sb3.ot.features import Standardizer
+    from koi_sb3.runs.plots import plot_reward_comparison
     from koi_sb3.suites import get_suite
 
     if not rollout.is_file():
@@ -135,7 +135,7 @@ def sweep(
     gpus_per_run: Annotated[float, typer.Option(help="GPUs each Ray task asks for (fractions share one).")] = 0.0,
 ) -> None:
     """Run every combination of a spec's [grid] (each a `koi-sb3 train` run directory), then summarise."""
-    from koi_sb3.sweep import BACKENDS, load_spec, run_status, run_sweep, summarise_sweep
+    from koi_sb3.runs.sweep import BACKENDS, load_spec, run_status, run_sweep, summarise_sweep
 
     if backend not in BACKENDS:
         raise ValueError(f"unknown --backend {backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -178,7 +178,7 @@ def sweep(
 
 def print_summary(records: list[dict[str, Any]]) -> None:
     """The sweep's table: success at fixed steps and over all evaluations (mean +- std over seeds), and BC."""
-    from koi_sb3.summary import format_steps
+    from koi_sb3.runs.summary import format_steps
 
     if not records:
         console.print("no evaluations yet")

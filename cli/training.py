@@ -29,7 +29,7 @@ from koi_sb3_cli.app import (
 from rich.markup import escape
 from rich.table import Table
 
-from koi_sb3.config import METHODS, PROTOCOLS, TrainConfig, with_settings
+from koi_sb3.runs.config import METHODS, PROTOCOLS, TrainConfig, with_settings
 
 # `train`'s options, one alias each (the options shared with other commands come from koi_sb3_cli.app).
 Task = Annotated[str | None, typer.Option(help=HELP["task"] + " Default: drawer-open-v3.")]
@@ -82,7 +82,7 @@ def train(
     dry_run: DryRun = False, resume: Resume = False, overwrite: Overwrite = False, keep_buffer: KeepBuffer = False,
 ) -> None:
     """Collect (or load) demos, compute key states, BC-pretrain, fine-tune with KOIDDPG, evaluate, plot."""
-    from koi_sb3.run_dir import resolved_config_json
+    from koi_sb3.runs.run_dir import resolved_config_json
     from koi_sb3.suites import get_suite
 
     if protocol is not None and protocol not in PROTOCOLS:
@@ -116,7 +116,7 @@ def _config_to_resume(run_dir: Path, task: str | None, method: str | None, steps
                       overwrite: bool) -> TrainConfig:
     """The stored config of the run ``--resume`` continues (a new ``--steps`` budget on top), or a ValueError for
     options that would change it."""
-    from koi_sb3.run_dir import load_run_config
+    from koi_sb3.runs.run_dir import load_run_config
 
     if overwrite:
         raise ValueError("--resume continues the run in --out and --overwrite starts it afresh: give one")
@@ -135,7 +135,7 @@ def _run(config: TrainConfig, run_dir: Path, resume: bool, overwrite: bool, step
     """Train with the progress display, then say where the results are (or how to continue an interrupted run)."""
     from koi_sb3_cli.progress import TrainingProgress
 
-    from koi_sb3.pipeline import train as run_training
+    from koi_sb3.runs.pipeline import train as run_training
 
     learning_starts = config.resolved_learner()["learning_starts"]
     if config.method != "bc" and not resume and config.steps <= learning_starts:
@@ -175,11 +175,11 @@ def evaluate(
                                                       "(for `koi-sb3 reward`).")] = None,
 ) -> None:
     """Success rate and return of a trained model, as a table."""
-    from koi_sb3.algorithm import KOIDDPG
     from koi_sb3.demos import save_demos
-    from koi_sb3.evaluation import InputMappedPolicy, evaluate_success, record_rollout
-    from koi_sb3.pipeline import learner_inputs, make_task_env
-    from koi_sb3.run_dir import load_run_config
+    from koi_sb3.learner.algorithm import KOIDDPG
+    from koi_sb3.runs.evaluation import InputMappedPolicy, evaluate_success, record_rollout
+    from koi_sb3.runs.pipeline import learner_inputs, make_task_env
+    from koi_sb3.runs.run_dir import load_run_config
     from koi_sb3.suites import get_suite
 
     if not model.is_file():

@@ -1,14 +1,17 @@
 """koi-sb3: KOI (hybrid key-state guided online imitation, CoRL 2024) for Stable-Baselines3.
 
-Layers, each adding one dependency: ``rewards`` and ``keystates`` (numpy, POT,
-OpenCV), ``wrapper`` (gymnasium), ``algorithm`` and ``buffers`` (SB3, torch), the
-env ``suites``, and the CLI. The names below load their layer on first use, so
-``import koi_sb3.rewards`` does not import SB3.
+Subpackages, each importing only those before it: ``demos`` and ``choices`` (the data and the named
+choices); ``ot`` (the OT reward and its features: numpy, POT) and ``keystates`` (OpenCV; a VLM
+client); ``envs`` (env wrappers and pixels: gymnasium); ``learner`` (KOIDDPG, its presets, proposals,
+buffers and networks: SB3, torch); ``suites`` (where envs and experts come from: Meta-World, any
+gymnasium env, LIBERO); ``runs`` (config, the `koi-sb3 train` pipeline, run directories, sweeps,
+summaries, plots); then the CLI. The names below load their subpackage on first use, so
+``import koi_sb3.ot.rewards`` does not import SB3.
 
 Example:
     >>> import koi_sb3
     >>> koi_sb3.KOIDDPG.__module__, koi_sb3.ot_rewards.__module__
-    ('koi_sb3.algorithm', 'koi_sb3.rewards')
+    ('koi_sb3.learner.algorithm', 'koi_sb3.ot.rewards')
 """
 
 from __future__ import annotations
@@ -30,20 +33,20 @@ __version__ = "0.1.0"
 
 # Public name -> the module that defines it.
 _EXPORTS = {
-    "KOIDDPG": "koi_sb3.algorithm",
-    "EpisodeRewardReplayBuffer": "koi_sb3.buffers",
+    "KOIDDPG": "koi_sb3.learner.algorithm",
+    "EpisodeRewardReplayBuffer": "koi_sb3.learner.buffers",
     "Demonstration": "koi_sb3.demos",
     "load_demos": "koi_sb3.demos",
     "save_demos": "koi_sb3.demos",
-    "Standardizer": "koi_sb3.features",
+    "Standardizer": "koi_sb3.ot.features",
     "KeyStates": "koi_sb3.keystates",
     "compute_key_states": "koi_sb3.keystates",
     "koi_weights": "koi_sb3.keystates",
-    "OTRewarder": "koi_sb3.rewards",
-    "RewardScaler": "koi_sb3.rewards",
-    "best_demo_rewards": "koi_sb3.rewards",
-    "ot_rewards": "koi_sb3.rewards",
-    "KOIRewardWrapper": "koi_sb3.wrapper",
+    "OTRewarder": "koi_sb3.ot.rewards",
+    "RewardScaler": "koi_sb3.ot.rewards",
+    "best_demo_rewards": "koi_sb3.ot.rewards",
+    "ot_rewards": "koi_sb3.ot.rewards",
+    "KOIRewardWrapper": "koi_sb3.envs.wrapper",
 }
 
 __all__ = [
@@ -65,13 +68,13 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
-    from koi_sb3.algorithm import KOIDDPG
-    from koi_sb3.buffers import EpisodeRewardReplayBuffer
     from koi_sb3.demos import Demonstration, load_demos, save_demos
-    from koi_sb3.features import Standardizer
+    from koi_sb3.envs.wrapper import KOIRewardWrapper
     from koi_sb3.keystates import KeyStates, compute_key_states, koi_weights
-    from koi_sb3.rewards import OTRewarder, RewardScaler, best_demo_rewards, ot_rewards
-    from koi_sb3.wrapper import KOIRewardWrapper
+    from koi_sb3.learner.algorithm import KOIDDPG
+    from koi_sb3.learner.buffers import EpisodeRewardReplayBuffer
+    from koi_sb3.ot.features import Standardizer
+    from koi_sb3.ot.rewards import OTRewarder, RewardScaler, best_demo_rewards, ot_rewards
 
 
 def __getattr__(name: str) -> Any:

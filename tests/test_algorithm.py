@@ -9,7 +9,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from koi_sb3 import KOIDDPG, KOIRewardWrapper
-from koi_sb3.buffers import EpisodeRewardReplayBuffer
+from koi_sb3.learner.buffers import EpisodeRewardReplayBuffer
 
 # The public code's learner (no proposals, no RLPD pieces) unless a test asks for more; small budgets.
 SMALL = {"learner": "paper", "learning_starts": 50, "batch_size": 32, "buffer_size": 2000, "seed": 0}
@@ -178,9 +178,9 @@ def test_save_load_round_trip(cartpole_demo, tmp_path):
 
 
 def test_real_metaworld_short_run(tmp_path):
-    from koi_sb3.features import Standardizer
     from koi_sb3.keystates import InfoFlagSemantic, compute_key_states
-    from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
+    from koi_sb3.ot.features import Standardizer
+    from koi_sb3.suites.metaworld.env import make_metaworld_env, record_expert_demo
 
     demo = record_expert_demo("drawer-open-v3", seed=0, max_steps=100, render=False)
     assert demo is not None
@@ -253,7 +253,7 @@ def test_target_policy_smoothing_is_on_and_clipped(cartpole_demo):
 
 
 def test_straight_through_clamp_passes_gradients():
-    from koi_sb3.algorithm import straight_through_clamp
+    from koi_sb3.learner.algorithm import straight_through_clamp
 
     x = th.tensor([-2.0, -0.5, 0.5, 3.0], requires_grad=True)
     y = straight_through_clamp(x)
@@ -283,7 +283,7 @@ def test_actor_loss_gives_q_gradient_to_out_of_range_actions(cartpole_demo):
 
 
 def test_diagnostics_sign_on_a_toy_problem(cartpole_demo):
-    from koi_sb3.algorithm import discounted_returns
+    from koi_sb3.learner.algorithm import discounted_returns
 
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo, max_steps=20), demos=[cartpole_demo],
                     learning_starts=10_000, batch_size=32, buffer_size=2000, seed=0)
@@ -402,7 +402,7 @@ def test_the_reward_scale_is_saved_with_the_model(cartpole_demo, tmp_path):
 
 @pytest.mark.parametrize("lam", [0.3, 1.0])
 def test_actor_loss_matches_its_formula_at_a_fixed_lambda(cartpole_demo, lam):
-    from koi_sb3.algorithm import straight_through_clamp
+    from koi_sb3.learner.algorithm import straight_through_clamp
 
     model = KOIDDPG("MlpPolicy", wrapped_cartpole(cartpole_demo), demos=[cartpole_demo], bc_weight_mode="constant",
                     **SMALL)
@@ -760,9 +760,9 @@ def test_bc_progress_off_a_terminal_is_a_line_every_tenth_and_verbose_logs_the_l
 def test_the_python_learner_is_the_one_the_cli_builds_to_the_bit():
     """KOIDDPG("MlpPolicy", env, demos=...) and `koi-sb3 train`'s learner for the same env: the same settings,
     and the same networks after the same first 200 updates from the same seed."""
-    from koi_sb3.config import config_for_protocol
     from koi_sb3.demos import Demonstration
-    from koi_sb3.pipeline import build_model, build_training_env, key_states_for, observation_demos
+    from koi_sb3.runs.config import config_for_protocol
+    from koi_sb3.runs.pipeline import build_model, build_training_env, key_states_for, observation_demos
 
     config = config_for_protocol("paper", task="drawer-close-v3", seed=3, learning_starts=300)
     rng = np.random.default_rng(0)  # a stand-in demo of the 39 values (the OT reward needs no success here)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from koi_sb3.buffers import EpisodeRewardReplayBuffer
+from koi_sb3.learner.buffers import EpisodeRewardReplayBuffer
 
 BOX = spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32)
 ACTION = spaces.Box(-1, 1, (1,), dtype=np.float32)

@@ -6,13 +6,13 @@ import pytest
 import torch
 from clitools import invoke
 
-from koi_sb3.algorithm import KOIDDPG
-from koi_sb3.config import TrainConfig, with_settings
 from koi_sb3.demos import load_demos
-from koi_sb3.features import relative_state
-from koi_sb3.pipeline import train
-from koi_sb3.run_dir import cpu_record, describe_cpu
+from koi_sb3.learner.algorithm import KOIDDPG
+from koi_sb3.runs.config import TrainConfig, with_settings
+from koi_sb3.runs.pipeline import train
+from koi_sb3.runs.run_dir import cpu_record, describe_cpu
 from koi_sb3.suites import get_suite
+from koi_sb3.suites.metaworld.features import relative_state
 
 TINY = ["--set", "max_episode_steps=60", "--set", "learning_starts=100", "--set", "batch_size=64",
         "--set", "checkpoint_every=200", "--set", "diagnostics_every=200", "--bc-steps", "20", "--eval-every", "200",
@@ -150,7 +150,7 @@ def test_protocol_presets_and_explicit_options():
 
 
 def test_a_format_1_config_migrates_to_its_learner_or_is_refused():
-    from koi_sb3.config import config_from_json
+    from koi_sb3.runs.config import config_from_json
 
     assert config_from_json(TrainConfig(steps=5).to_json()) == TrainConfig(steps=5)
     format_1 = {"protocol": "paper", "task": "door-open-v3", "steps": 100, "bc_steps": 2000, "learning_starts": 6000,
@@ -171,8 +171,8 @@ def test_a_format_1_config_migrates_to_its_learner_or_is_refused():
 
 
 def test_every_suite_gets_the_same_learner_and_only_meta_world_maps_its_inputs():
-    from koi_sb3.config import config_for_protocol
-    from koi_sb3.pipeline import learner_inputs
+    from koi_sb3.runs.config import config_for_protocol
+    from koi_sb3.runs.pipeline import learner_inputs
 
     paper = config_for_protocol("paper", task="drawer-open-v3")
     native = config_for_protocol("native", suite="gymnasium", task="Pendulum-v1")

@@ -165,7 +165,7 @@ def test_pendulum_from_the_defaults_picks_key_states_without_flags_and_reads_ret
     assert json.loads((run / "keystates.json").read_text())["demos"][0]["semantic_source"]["source"] == "uvd"
     rows = (run / "evaluations.csv").read_text().split()[1:]
     assert [row.split(",")[1] for row in rows] == ["", "", ""]  # success unknown, not 0
-    from koi_sb3.plots import learning_curve_data
+    from koi_sb3.runs.plots import learning_curve_data
 
     curve = learning_curve_data([run])
     assert {r["metric"] for r in curve} == {"mean_return"} and curve[0]["mean"] < 0

@@ -8,7 +8,7 @@ import pytest
 from envs import ContinuousCartPole, expert_action, pendulum_controller
 from stable_baselines3 import DDPG, PPO
 
-from koi_sb3.demo_sources import demos_from_minari, demos_from_robomimic, load_policy, record_policy_demos
+from koi_sb3.envs.demo_sources import demos_from_minari, demos_from_robomimic, load_policy, record_policy_demos
 
 
 @pytest.fixture(scope="module")

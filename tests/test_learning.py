@@ -2,8 +2,8 @@
 
 import pytest
 
-from koi_sb3.config import config_for_protocol
-from koi_sb3.pipeline import train
+from koi_sb3.runs.config import config_for_protocol
+from koi_sb3.runs.pipeline import train
 
 
 @pytest.mark.slow

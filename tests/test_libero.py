@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from clitools import invoke
 
-from koi_sb3.config import config_for_protocol
+from koi_sb3.runs.config import config_for_protocol
 from koi_sb3.suites import get_suite
 from koi_sb3.suites.libero import LIBERO_GOAL_TASKS, PAPER_TASKS, LiberoEnv
 
@@ -126,7 +126,7 @@ def test_key_states_on_a_libero_demo_from_flags_indices_and_a_vlm(tmp_path):
 
     from vlm_server import ScriptedServer
 
-    from koi_sb3.pipeline import key_states_for
+    from koi_sb3.runs.pipeline import key_states_for
     from koi_sb3.suites.libero import collect_expert_demos
 
     task = "put_the_wine_bottle_on_top_of_the_cabinet"

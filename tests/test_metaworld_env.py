@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from koi_sb3.config import config_for_protocol
-from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
-from koi_sb3.pipeline import make_task_env
+from koi_sb3.runs.config import config_for_protocol
+from koi_sb3.runs.pipeline import make_task_env
+from koi_sb3.suites.metaworld.env import make_metaworld_env, record_expert_demo
 
 
 def run_episode(env):

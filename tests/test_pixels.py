@@ -13,17 +13,17 @@ from envs import ContinuousCartPole, expert_action, record_demo
 from gymnasium import spaces
 
 from koi_sb3 import KOIDDPG, KOIRewardWrapper
-from koi_sb3.buffers import EpisodeRewardReplayBuffer
-from koi_sb3.config import TrainConfig
 from koi_sb3.demos import Demonstration
-from koi_sb3.encoders import DrQPolicy
-from koi_sb3.evaluation import evaluate_success, record_rollout
-from koi_sb3.learned_rewards import LearnedOTReward, unflatten_observations
-from koi_sb3.metaworld_env import record_expert_demo
-from koi_sb3.pixel_buffer import FrameStackReplayBuffer
-from koi_sb3.pixels import PixelObservation, pixel_demos, random_shift, stack_frames
-from koi_sb3.rewards import OTRewarder
+from koi_sb3.envs.pixels import PixelObservation, pixel_demos, random_shift, stack_frames
+from koi_sb3.learner.buffers import EpisodeRewardReplayBuffer
+from koi_sb3.learner.encoders import DrQPolicy
+from koi_sb3.learner.learned_reward import LearnedOTReward, unflatten_observations
+from koi_sb3.learner.pixel_buffer import FrameStackReplayBuffer
+from koi_sb3.ot.rewards import OTRewarder
+from koi_sb3.runs.config import TrainConfig
+from koi_sb3.runs.evaluation import evaluate_success, record_rollout
 from koi_sb3.suites import get_suite
+from koi_sb3.suites.metaworld.env import record_expert_demo
 
 
 @pytest.fixture(autouse=True)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from clitools import invoke
 
-from koi_sb3.plots import PANEL_NOTES, diagnostics_figure, learning_curve_data, plot_diagnostics
+from koi_sb3.runs.plots import PANEL_NOTES, diagnostics_figure, learning_curve_data, plot_diagnostics
 
 
 def write_progress(run_dir, rows):

@@ -7,7 +7,7 @@ from envs import ContinuousCartPole
 from stable_baselines3.common.logger import configure
 
 from koi_sb3 import KOIDDPG, KOIRewardWrapper
-from koi_sb3.precision import native_bf16, read_cpu_flags, resolve_precision
+from koi_sb3.learner.precision import native_bf16, read_cpu_flags, resolve_precision
 
 SMALL = {"learning_starts": 10_000, "batch_size": 64, "buffer_size": 2000, "seed": 0}
 
@@ -114,8 +114,8 @@ def test_a_bf16_model_saves_and_loads_into_fp32(cartpole_demo, tmp_path):
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA GPU")
 def test_cuda_end_to_end_then_load_on_cpu(tmp_path):
-    from koi_sb3.config import config_for_protocol
-    from koi_sb3.pipeline import train
+    from koi_sb3.runs.config import config_for_protocol
+    from koi_sb3.runs.pipeline import train
 
     config = config_for_protocol("fixed-variation", steps=600, bc_steps=50, learning_starts=200, eval_every=300,
                                  eval_episodes=1, max_episode_steps=60, batch_size=64, device="cuda",

@@ -2,7 +2,7 @@ import numpy as np
 import ot
 import pytest
 
-from koi_sb3.rewards import OTRewarder, RewardScaler, best_demo_rewards, cosine_cost, ot_rewards
+from koi_sb3.ot.rewards import OTRewarder, RewardScaler, best_demo_rewards, cosine_cost, ot_rewards
 
 
 def test_plan_marginals_equal_the_weights_when_converged():
@@ -161,7 +161,7 @@ def test_long_episode_matches_pot():
 
 
 def test_kernels_split_into_cache_sized_chunks_give_the_same_rewards(monkeypatch):
-    import koi_sb3.rewards as rewards_module
+    import koi_sb3.ot.rewards as rewards_module
 
     rng = np.random.default_rng(3)
     agent = rng.normal(size=(30, 5))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from clitools import invoke
 
-from koi_sb3.config import TrainConfig, config_for_protocol
+from koi_sb3.runs.config import TrainConfig, config_for_protocol
 from koi_sb3.suites import available_suites, get_suite
 from koi_sb3.suites.base import SeedFirstReset, SuccessInfo, Suite
 from koi_sb3.suites.gymnasium import GymnasiumSuite, make_gymnasium_env

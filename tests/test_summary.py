@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from koi_sb3.summary import pool_records, summarise_runs
+from koi_sb3.runs.summary import pool_records, summarise_runs
 
 _CRITERIA = Path(__file__).resolve().parents[1] / "benchmarks" / "criteria.py"
 _spec = importlib.util.spec_from_file_location("criteria", _CRITERIA)

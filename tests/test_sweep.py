@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from clitools import invoke
 
-from koi_sb3.sweep import SweepSpec, load_spec, run_status, run_sweep
+from koi_sb3.runs.sweep import SweepSpec, load_spec, run_status, run_sweep
 
 TINY = {"steps": 300, "bc_steps": 20, "max_episode_steps": 60, "learning_starts": 100, "batch_size": 64,
         "checkpoint_every": 100, "diagnostics_every": 100, "eval_every": 100, "eval_episodes": 1}
@@ -192,7 +192,7 @@ def test_pool_workers_stop_when_the_sweep_process_dies(tmp_path):
     parent_script = tmp_path / "parent.py"
     parent_script.write_text(textwrap.dedent("""
         import os, time
-        from koi_sb3.sweep import worker_pool
+        from koi_sb3.runs.sweep import worker_pool
         if __name__ == "__main__":
             with worker_pool(1) as pool:
                 print(pool.submit(os.getpid).result(), flush=True)
@@ -213,7 +213,7 @@ def test_pool_workers_stop_when_the_sweep_process_dies(tmp_path):
 
 @pytest.mark.parametrize("backend", ["local", "ray"])
 def test_a_sweep_whose_runs_are_all_done_starts_no_worker(tmp_path, monkeypatch, backend):
-    import koi_sb3.sweep as sweep_module
+    import koi_sb3.runs.sweep as sweep_module
 
     spec = load_spec(write_spec(tmp_path / "spec.toml", tmp_path / "out", {"seed": [0, 1]}, {"demos": "d.npz"}))
     runs = spec.runs()

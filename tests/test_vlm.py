@@ -11,7 +11,7 @@ from vlm_server import ScriptedServer
 pytest.importorskip("openai")
 
 from koi_sb3.demos import Demonstration
-from koi_sb3.vlm import VLMError, VLMSemantic, VLMSettings, parse_json_answer
+from koi_sb3.keystates.vlm import VLMError, VLMSemantic, VLMSettings, parse_json_answer
 
 SUBGOALS = ["the gripper reaches the handle", "the drawer is open"]
 

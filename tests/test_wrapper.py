@@ -9,7 +9,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from koi_sb3 import KOIRewardWrapper, RewardScaler, Standardizer
 from koi_sb3.demos import Demonstration
 from koi_sb3.keystates import koi_weights
-from koi_sb3.rewards import ot_rewards
+from koi_sb3.ot.rewards import ot_rewards
 
 
 def run_episode(env, policy, seed=0):
@@ -176,7 +176,7 @@ def test_terminal_info_reaches_the_learner_through_vec_envs(cartpole_demo, vec_e
 
 def test_real_metaworld_expert_episode_gets_koi_rewards():
     from koi_sb3.keystates import InfoFlagSemantic, compute_key_states
-    from koi_sb3.metaworld_env import make_metaworld_env, record_expert_demo
+    from koi_sb3.suites.metaworld.env import make_metaworld_env, record_expert_demo
 
     demo = record_expert_demo("drawer-open-v3", seed=0, max_steps=150, render=True)
     assert demo is not None and demo.frames is not None and demo.frames.shape[1:] == (84, 84, 3)

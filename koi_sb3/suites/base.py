@@ -32,10 +32,10 @@ import numpy as np
 
 from koi_sb3.choices import check_choice
 from koi_sb3.demos import Demonstration
-from koi_sb3.features import Featurizer, Standardizer
+from koi_sb3.ot.features import Featurizer, Standardizer
 
 if TYPE_CHECKING:
-    from koi_sb3.config import TrainConfig
+    from koi_sb3.runs.config import TrainConfig
 
 __all__ = ["EVALUATION_SEED_OFFSET", "ActionRepeat", "SeedFirstReset", "SuccessInfo", "Suite"]
 
@@ -47,7 +47,7 @@ class Suite(abc.ABC):
 
     Attributes:
         name: the suite's name (``TrainConfig.suite``).
-        protocols: the presets of :data:`koi_sb3.config.PROTOCOLS` that make sense here; the first is
+        protocols: the presets of :data:`koi_sb3.runs.config.PROTOCOLS` that make sense here; the first is
             the default.
         observation_modes: the ``TrainConfig.obs`` values the suite can make envs for.
         features: the ``TrainConfig.features`` values it supports (``relative`` is Meta-World's).
@@ -95,7 +95,7 @@ class Suite(abc.ABC):
                             out: str | os.PathLike[str]) -> list[Demonstration]:
         """Record ``episodes`` expert demos for ``config`` into ``out`` (.npz); suites without an expert refuse."""
         raise ValueError(f"suite {self.name} has no scripted expert for {config.task!r}: record demos from a policy "
-                         "or a dataset first (koi_sb3.demo_sources) and set `demos`")
+                         "or a dataset first (koi_sb3.envs.demo_sources) and set `demos`")
 
     def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
         """The info flags that mark subgoals of ``config.task`` for ``semantic=info``."""

@@ -4,7 +4,7 @@ Success is read from ``info[success_key]`` (``is_success`` by default, SB3's con
 the env keeps its own episode limit unless ``max_episode_steps`` is set.
 
 Example:
-    >>> from koi_sb3.config import config_for_protocol
+    >>> from koi_sb3.runs.config import config_for_protocol
     >>> config = config_for_protocol("native", suite="gymnasium", task="Pendulum-v1")
     >>> env = GymnasiumSuite().make_env(config)
     >>> env.observation_space.shape, env.spec.max_episode_steps
@@ -24,11 +24,11 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 from gymnasium.wrappers import TimeLimit
 
-from koi_sb3.pixels import PixelObservation
+from koi_sb3.envs.pixels import PixelObservation
 from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, ActionRepeat, SeedFirstReset, SuccessInfo, Suite
 
 if TYPE_CHECKING:
-    from koi_sb3.config import TrainConfig
+    from koi_sb3.runs.config import TrainConfig
 
 __all__ = ["GymnasiumSuite", "make_gymnasium_env"]
 

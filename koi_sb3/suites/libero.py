@@ -8,7 +8,7 @@ also the 128x128 ``agentview`` camera rendered upright. Install LIBERO with
 ``bash .ci/setup_libero.sh`` (``.ci/setup.sh`` runs it).
 
 Example:
-    >>> from koi_sb3.config import config_for_protocol
+    >>> from koi_sb3.runs.config import config_for_protocol
     >>> config = config_for_protocol("libero", suite="libero", task="put_the_bowl_on_the_plate")
     >>> env = LiberoSuite().make_env(config)  # doctest: +SKIP
     >>> env.observation_space.shape  # doctest: +SKIP
@@ -35,12 +35,12 @@ from gymnasium import spaces
 from gymnasium.wrappers import TimeLimit
 
 from koi_sb3.demos import Demonstration, save_demos
-from koi_sb3.pixels import PixelObservation
+from koi_sb3.envs.pixels import PixelObservation
 from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, Suite
 from koi_sb3.suites.libero_experts import TASK_SPECS, PickPlaceExpert, subgoal_flags
 
 if TYPE_CHECKING:
-    from koi_sb3.config import TrainConfig
+    from koi_sb3.runs.config import TrainConfig
 
 __all__ = ["LIBERO_GOAL_TASKS", "PAPER_TASKS", "LiberoEnv", "LiberoSuite", "collect_expert_demos", "expert_episode",
            "import_libero"]

@@ -27,7 +27,7 @@ import numpy as np
 
 from koi_sb3._files import atomic_path
 from koi_sb3.demos import Demonstration
-from koi_sb3.pixels import PIXELS_KEY
+from koi_sb3.envs.pixels import PIXELS_KEY
 
 __all__ = ["EVALUATIONS_HEADER", "EvaluationResult", "InputMappedPolicy", "drop_evaluations_after",
            "evaluate_success", "last_evaluation", "record_evaluation", "record_rollout"]

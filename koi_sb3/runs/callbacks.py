@@ -12,8 +12,8 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from koi_sb3.evaluation import record_evaluation
-from koi_sb3.run_dir import save_checkpoint
+from koi_sb3.runs.evaluation import record_evaluation
+from koi_sb3.runs.run_dir import save_checkpoint
 
 __all__ = ["AtMultiplesOf", "Checkpointer", "PeriodicEvaluation", "ProgressCallback"]
 

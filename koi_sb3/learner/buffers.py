@@ -36,7 +36,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from koi_sb3.episode_rewards import REWARD_INFO_KEY, EpisodeRewards
+from koi_sb3.ot.episode import REWARD_INFO_KEY, EpisodeRewards
 
 __all__ = ["EpisodeRewardReplayBuffer", "FinishedEpisode", "discounted_returns"]
 
@@ -79,7 +79,7 @@ class EpisodeRewardReplayBuffer(ReplayBuffer):
         handle_timeout_termination: as in SB3's ``ReplayBuffer``.
         n_steps: n-step returns (1 gives one-step TD targets).
         gamma: discount for the n-step sum.
-        info_key: the final step's info key with an :class:`koi_sb3.episode_rewards.EpisodeRewards`
+        info_key: the final step's info key with an :class:`koi_sb3.ot.episode.EpisodeRewards`
             (:class:`koi_sb3.KOIRewardWrapper` writes ``REWARD_INFO_KEY``). When it also holds
             ``raw_rewards`` and ``scale`` (the wrapper's do), the buffer keeps the first
             episode's scale as the run's (``reward_scale``) and writes ``raw_rewards * reward_scale``

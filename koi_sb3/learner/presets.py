@@ -106,7 +106,7 @@ def learner_settings(learner: str = "koi", *, pixels: bool = False, **overrides:
     """The preset ``learner`` for state (or ``pixels``) observations with ``overrides`` on top, checked.
 
     Overrides that are None keep the preset's value. Every rule on a setting is checked here, once,
-    for :class:`koi_sb3.KOIDDPG` and :class:`koi_sb3.config.TrainConfig` alike; a ValueError names the
+    for :class:`koi_sb3.KOIDDPG` and :class:`koi_sb3.runs.config.TrainConfig` alike; a ValueError names the
     setting and what it accepts.
     """
     check_choice("learner", learner, tuple(LEARNERS))

@@ -4,7 +4,7 @@ SB3's layout keeps the whole stacked observation twice per step (``obs`` and ``n
 with a stack of 3 84x84 RGB frames that is 6 frames a step, about 19 GB for 150,000 steps.
 :class:`FrameStackReplayBuffer` keeps only each step's newest frame (and, for the last
 step of an episode, the frame it ended on) and rebuilds the stacks when sampling, as
-:class:`koi_sb3.pixels.PixelObservation` built them: oldest frame first, the reset frame
+:class:`koi_sb3.envs.pixels.PixelObservation` built them: oldest frame first, the reset frame
 repeated at an episode's start. That is about 3.2 GB for 150,000 steps.
 
 Example:
@@ -33,9 +33,9 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer
 
-from koi_sb3.buffers import EpisodeRewardReplayBuffer
-from koi_sb3.episode_rewards import REWARD_INFO_KEY
-from koi_sb3.pixels import PIXELS_KEY
+from koi_sb3.envs.pixels import PIXELS_KEY
+from koi_sb3.learner.buffers import EpisodeRewardReplayBuffer
+from koi_sb3.ot.episode import REWARD_INFO_KEY
 
 __all__ = ["FrameStackReplayBuffer"]
 
@@ -43,7 +43,7 @@ CHANNELS = 3  # one RGB frame of the stack
 
 
 class FrameStackReplayBuffer(EpisodeRewardReplayBuffer):
-    """:class:`koi_sb3.buffers.EpisodeRewardReplayBuffer` for ``(3 * stack, H, W)`` uint8 observations
+    """:class:`koi_sb3.learner.buffers.EpisodeRewardReplayBuffer` for ``(3 * stack, H, W)`` uint8 observations
     (or a Dict with them under ``"pixels"``; its other entries are stored as they come).
 
     Sampling, n-step returns and the episode bookkeeping are the parent's; only the storage

@@ -1,7 +1,7 @@
 """What the reward wrapper hands the learner when an episode ends: one key, one typed payload.
 
 :class:`koi_sb3.KOIRewardWrapper` writes an :class:`EpisodeRewards` into the final step's
-``info[REWARD_INFO_KEY]``; :class:`koi_sb3.buffers.EpisodeRewardReplayBuffer` reads it
+``info[REWARD_INFO_KEY]``; :class:`koi_sb3.learner.buffers.EpisodeRewardReplayBuffer` reads it
 into its pending rows and :class:`koi_sb3.KOIDDPG` logs it. Only ``rewards`` is required,
 so a user's own wrapper can hand over rewards computed any way.
 

@@ -38,7 +38,7 @@ from matplotlib.ticker import FuncFormatter
 from koi_sb3._files import atomic_path
 from koi_sb3.demos import Demonstration
 from koi_sb3.keystates import KeyStates
-from koi_sb3.rewards import OTResult, ot_rewards
+from koi_sb3.ot.rewards import OTResult, ot_rewards
 
 __all__ = ["DIAGNOSTIC_PANELS", "PANEL_NOTES", "diagnostics_figure", "learning_curve_data", "plot_diagnostics",
            "plot_key_states", "plot_learning_curves", "plot_reward_comparison", "read_diagnostics", "read_evaluations",
@@ -125,7 +125,7 @@ def setting_labels(run_dirs: Sequence[Path], configs: Sequence[dict[str, Any]]) 
         >>> setting_labels(runs, configs)
         ['koi (bc_steps=10)', 'koi (bc_steps=20)', 'koi (bc_steps=20)']
     """
-    from koi_sb3.config import TrainConfig
+    from koi_sb3.runs.config import TrainConfig
 
     known = {f.name for f in fields(TrainConfig)} - NOT_A_SETTING
     labels = []

@@ -37,7 +37,7 @@ from koi_sb3.choices import (
     SemanticSourceName,
     check_choice,
 )
-from koi_sb3.learners import LEARNER_SETTINGS, learner_settings
+from koi_sb3.learner.presets import LEARNER_SETTINGS, learner_settings
 
 __all__ = ["CONFIG_FORMAT", "METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TrainConfig", "checked_field_value",
            "config_for_protocol", "config_from_json", "migrate_config", "split_learner_settings", "with_settings"]
@@ -82,7 +82,7 @@ class TrainConfig:
     """Everything `koi-sb3 train` needs; saved as config.json in the run directory.
 
     The env and its protocol, the demos, the key states and the OT reward are fields; the learner is
-    ``learner`` (a preset of :mod:`koi_sb3.learners`) with ``learner_kwargs`` on top, resolved by the
+    ``learner`` (a preset of :mod:`koi_sb3.learner.presets`) with ``learner_kwargs`` on top, resolved by the
     same function :class:`koi_sb3.KOIDDPG` uses (:meth:`resolved_learner`).
     """
 
@@ -102,7 +102,7 @@ class TrainConfig:
     policy_inputs: PolicyInputs = "auto"
     """What the actor and critic see of a state observation: observation (the env's vector as it is) | relative
     (Meta-World: hand minus object, object minus goal, the gripper and the object's orientation, 11 values that do
-    not move with the task variation: koi_sb3.features.relative_state) | auto (relative for Meta-World state runs,
+    not move with the task variation: koi_sb3.suites.metaworld.features.relative_state) | auto (relative for Meta-World state runs,
     observation elsewhere). The OT reward and the key states still come from the full observation."""
     frame_stack: int = 3
     """Frames per pixel observation (the paper's 3)."""
@@ -117,9 +117,9 @@ class TrainConfig:
     """koi | rot (uniform marginal) | bc (no fine-tuning) | koi-no-mcm | koi-no-sdm | koi-no-both."""
     learner: str = "koi"
     """The learner preset: koi (the measured default: BC proposals with a calibrated margin, RLPD's critic pieces)
-    | paper (the public KOI/ROT code's learner); see koi_sb3.learners."""
+    | paper (the public KOI/ROT code's learner); see koi_sb3.learner.presets."""
     learner_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Learner settings over the preset (`--set bc_alpha=0.05` goes here): any of koi_sb3.learners.LEARNER_SETTINGS."""
+    """Learner settings over the preset (`--set bc_alpha=0.05` goes here): any of koi_sb3.learner.presets.LEARNER_SETTINGS."""
     steps: int = 20_000
     """Online env steps of fine-tuning."""
     seed: int = 0
@@ -170,7 +170,7 @@ class TrainConfig:
     """Marginal preset: public-code (variances, uniform floor) | paper (std devs, no floor)."""
     features: Features = "relative"
     """OT features: relative (Meta-World positions relative to the object and goal, z-scored on the demos: see
-    koi_sb3.features.RelativeMetaWorldFeatures) | standardized (the observations z-scored) | raw observations."""
+    koi_sb3.suites.metaworld.features.RelativeMetaWorldFeatures) | standardized (the observations z-scored) | raw observations."""
     feature_min_std: float = 0.05
     """Floor of the standardiser's per-dimension std (observation units)."""
     reward_target: float = 10.0

@@ -17,7 +17,7 @@ half-written one. Layout::
 
 Example:
     >>> import tempfile
-    >>> from koi_sb3.config import TrainConfig
+    >>> from koi_sb3.runs.config import TrainConfig
     >>> run = Path(tempfile.mkdtemp())
     >>> write_config(run, TrainConfig(task="door-open-v3"))
     >>> load_run_config(run).task
@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from koi_sb3._files import atomic_path, atomic_write_text
-from koi_sb3.config import TrainConfig, config_from_json, dumps
+from koi_sb3.runs.config import TrainConfig, config_from_json, dumps
 
 __all__ = ["CHECKPOINT", "REPLAY_BUFFER", "SPEED_FLAGS", "clear_run", "clear_unstarted_run", "cpu_record",
            "describe_cpu", "kept_checkpoint_path", "load_run_config", "make_logger", "resolved_config_json",
@@ -63,7 +63,7 @@ def cpu_record(cpuinfo: str | Path = "/proc/cpuinfo") -> dict[str, Any]:
         >>> sorted(cpu_record())
         ['family', 'model', 'model_name', 'speed_flags']
     """
-    from koi_sb3.precision import read_cpu_flags  # torch loads with it; a run has it loaded already
+    from koi_sb3.learner.precision import read_cpu_flags  # torch loads with it; a run has it loaded already
 
     try:
         lines = Path(cpuinfo).read_text().splitlines()
@@ -123,7 +123,7 @@ def resolved_config_json(config: TrainConfig, **extra: Any) -> str:
     import torch
     from stable_baselines3.common.utils import get_device
 
-    from koi_sb3.precision import resolve_precision, resolve_torch_threads
+    from koi_sb3.learner.precision import resolve_precision, resolve_torch_threads
 
     learner = config.resolved_learner()
     device = get_device(learner["device"])
@@ -217,7 +217,7 @@ def clear_run(run_dir: Path, *, recorded_demos: bool) -> None:
 
 def write_final_model(model: Any, run_dir: Path) -> Path:
     """final_model.zip, learning_curve.png and (with diagnostics logged) diagnostics.png."""
-    from koi_sb3.plots import plot_diagnostics, plot_learning_curves, read_diagnostics
+    from koi_sb3.runs.plots import plot_diagnostics, plot_learning_curves, read_diagnostics
 
     final_model = run_dir / "final_model.zip"
     with atomic_path(final_model) as temporary:

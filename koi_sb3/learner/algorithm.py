@@ -2,22 +2,22 @@
 
 What changes from :class:`stable_baselines3.DDPG`, and why:
 
-* Hyperparameters come from a learner preset (:mod:`koi_sb3.learners`; ``learner="koi"`` by
+* Hyperparameters come from a learner preset (:mod:`koi_sb3.learner.presets`; ``learner="koi"`` by
   default), the same one `koi-sb3 train` builds; any keyword given overrides the preset's value.
 * ``train()``: the actor loss becomes ``-(1 - lam) * Q(s, a) + alpha * lam * L_BC`` (ROT / KOI; see
   :meth:`KOIDDPG.actor_loss`); TD3's ``train`` computes the actor loss inline, so it is
   overridden whole, with the critic update unchanged.
-* The replay buffer is :class:`koi_sb3.buffers.EpisodeRewardReplayBuffer`: it samples only
+* The replay buffer is :class:`koi_sb3.learner.buffers.EpisodeRewardReplayBuffer`: it samples only
   transitions whose OT rewards have arrived, with n-step returns.
 * No uniform-random warm-up: the BC policy acts from the first step, as in the public code;
   ``learning_starts`` only delays updates.
 * :meth:`KOIDDPG.pretrain_bc` fits the actor to the demos before ``learn``.
-* ``proposals`` (:class:`koi_sb3.proposals.BCProposals`, IBRL): the frozen BC policy proposes an
+* ``proposals`` (:class:`koi_sb3.learner.proposals.BCProposals`, IBRL): the frozen BC policy proposes an
   action beside the actor's when acting, evaluating and bootstrapping, and the critic picks.
-* Pixel observations (``"CnnPolicy"`` / ``"MultiInputPolicy"``: :class:`koi_sb3.encoders.DrQPolicy`):
-  a frame-once replay buffer (:class:`koi_sb3.pixel_buffer.FrameStackReplayBuffer`), DrQ's
+* Pixel observations (``"CnnPolicy"`` / ``"MultiInputPolicy"``: :class:`koi_sb3.learner.encoders.DrQPolicy`):
+  a frame-once replay buffer (:class:`koi_sb3.learner.pixel_buffer.FrameStackReplayBuffer`), DrQ's
   random shifts of every batch, and OT rewards on the learner's own features
-  (``learned_reward``: :class:`koi_sb3.learned_rewards.LearnedOTReward`).
+  (``learned_reward``: :class:`koi_sb3.learner.learned_reward.LearnedOTReward`).
 
 Example:
     >>> import gymnasium as gym, numpy as np
@@ -46,20 +46,20 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import configure_logger, polyak_update
 from torch.nn import functional as F
 
-from koi_sb3.buffers import EpisodeRewardReplayBuffer, discounted_returns
 from koi_sb3.choices import BC_WEIGHT_MODES
-from koi_sb3.demo_transitions import concatenate_samples
 from koi_sb3.demos import Demonstration
-from koi_sb3.diagnostics import critic_diagnostics
-from koi_sb3.encoders import DrQPolicy, is_pixel_space
-from koi_sb3.episode_learning import EpisodeRewardDDPG
-from koi_sb3.episode_rewards import REWARD_INFO_KEY
-from koi_sb3.learned_rewards import LearnedOTReward
-from koi_sb3.learners import learner_settings
-from koi_sb3.networks import KOIPolicy, policy_kwargs_for
-from koi_sb3.precision import autocast, resolve_precision, resolve_torch_threads
-from koi_sb3.progress import progress_lines
-from koi_sb3.proposals import BCProposals
+from koi_sb3.learner.buffers import EpisodeRewardReplayBuffer, discounted_returns
+from koi_sb3.learner.demo_transitions import concatenate_samples
+from koi_sb3.learner.diagnostics import critic_diagnostics
+from koi_sb3.learner.encoders import DrQPolicy, is_pixel_space
+from koi_sb3.learner.episode_learning import EpisodeRewardDDPG
+from koi_sb3.learner.learned_reward import LearnedOTReward
+from koi_sb3.learner.networks import KOIPolicy, policy_kwargs_for
+from koi_sb3.learner.precision import autocast, resolve_precision, resolve_torch_threads
+from koi_sb3.learner.presets import learner_settings
+from koi_sb3.learner.progress import progress_lines
+from koi_sb3.learner.proposals import BCProposals
+from koi_sb3.ot.episode import REWARD_INFO_KEY
 
 __all__ = ["BC_WEIGHT_MODES", "KOIDDPG", "concatenate_samples", "discounted_returns", "straight_through_clamp"]
 
@@ -95,11 +95,11 @@ class KOIDDPG(EpisodeRewardDDPG):
     Args:
         policy, env: as in SB3's DDPG; wrap the env in :class:`koi_sb3.KOIRewardWrapper`.
         demos: demonstrations for BC pretraining and the BC regulariser.
-        learner: the preset (``"koi"`` or ``"paper"``, :mod:`koi_sb3.learners`) that every hyperparameter
+        learner: the preset (``"koi"`` or ``"paper"``, :mod:`koi_sb3.learner.presets`) that every hyperparameter
             left at None takes its value from, for this env's kind of observation; ``learner_settings`` holds
-            what was resolved, :data:`koi_sb3.learners.LEARNER_SETTINGS` what each setting does.
+            what was resolved, :data:`koi_sb3.learner.presets.LEARNER_SETTINGS` what each setting does.
         success_bonus: added to each step's reward in a successful episode (the paper's LIBERO: 5).
-        reward_info_key, learned_reward: where the OT rewards come from (:mod:`koi_sb3.episode_learning`).
+        reward_info_key, learned_reward: where the OT rewards come from (:mod:`koi_sb3.learner.episode_learning`).
         policy_kwargs: SB3's, merged over the preset's network; Adam runs its fused kernel unless it names
             another optimizer. The rest: as in SB3's DDPG.
 
@@ -107,14 +107,14 @@ class KOIDDPG(EpisodeRewardDDPG):
         bc_constant, bc_linear_schedule: ``lam`` of ``bc_weight_mode`` ``"constant"`` (0.9, the paper's real
             robot) and ``"linear"`` (``(start, end, env_steps)``, the paper's linear(1, 0.1, 20000)).
         actor_noise_std: std of the noise on the policy's action in the actor loss (``exploration_std``).
-        proposals: the :class:`koi_sb3.proposals.BCProposals` that pick the action that acts.
+        proposals: the :class:`koi_sb3.learner.proposals.BCProposals` that pick the action that acts.
     """
 
     policy_aliases = {**DDPG.policy_aliases, "MlpPolicy": KOIPolicy,  # noqa: RUF012 (SB3's convention)
                       "CnnPolicy": DrQPolicy, "MultiInputPolicy": DrQPolicy}
     bc_constant = 0.9
     bc_linear_schedule = (1.0, 0.1, 20_000)
-    # Set from the resolved learner settings (koi_sb3.learners), one attribute each.
+    # Set from the resolved learner settings (koi_sb3.learner.presets), one attribute each.
     bc_weight_mode: str
     bc_alpha: float
     bc_loss_form: str
@@ -127,7 +127,7 @@ class KOIDDPG(EpisodeRewardDDPG):
     augmentation_pad: int
     torch_threads: int
 
-    def __init__(  # the learner settings (koi_sb3.learners), then SB3's; None takes the preset's value
+    def __init__(  # the learner settings (koi_sb3.learner.presets), then SB3's; None takes the preset's value
         self, policy: str | type, env: GymEnv | str, demos: Sequence[Demonstration] = (), *, learner: str = "koi",
         bc_weight_mode: str | None = None, bc_alpha: float | None = None, bc_loss_form: str | None = None,
         bc_batch_size: int | None = None, bc_learning_rate: float | None = None, exploration_std: float | None = None,
@@ -156,7 +156,7 @@ class KOIDDPG(EpisodeRewardDDPG):
         settings = {**learner_settings(learner, pixels=_is_pixel_env(env, policy), **given), **as_given}
         if learned_reward is None and reward_info_key is None:
             raise ValueError("`reward_info_key=None` means the learner computes the rewards: pass `learned_reward` "
-                             "(koi_sb3.learned_rewards.LearnedOTReward), or keep the wrapper's info key")
+                             "(koi_sb3.learner.learned_reward.LearnedOTReward), or keep the wrapper's info key")
         if learned_reward is not None:
             if settings["demo_batch_fraction"] > 0:
                 raise ValueError("`demo_batch_fraction` > 0 needs the reward wrapper's demo rewards; a learned "
@@ -383,7 +383,7 @@ class KOIDDPG(EpisodeRewardDDPG):
 
     def select_actions(self, observations: th.Tensor) -> th.Tensor:
         """The actions ``predict`` takes, ``(B, act_dim)`` in [-1, 1]: ``pi(s)``, or with proposals the one per state
-        that :meth:`koi_sb3.proposals.BCProposals.choose` picks of ``pi(s)`` and ``pi_bc(s)``."""
+        that :meth:`koi_sb3.learner.proposals.BCProposals.choose` picks of ``pi(s)`` and ``pi_bc(s)``."""
         actions = self.actor(observations)
         if not self.proposals.enabled:
             return actions
@@ -452,7 +452,7 @@ class KOIDDPG(EpisodeRewardDDPG):
         polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
 
     def diagnostics(self, episodes: int = 10) -> dict[str, float]:
-        """What the critic believes against what happened (:func:`koi_sb3.diagnostics.critic_diagnostics`)."""
+        """What the critic believes against what happened (:func:`koi_sb3.learner.diagnostics.critic_diagnostics`)."""
         return critic_diagnostics(self, episodes)
 
     # ---- demo rows and pi_bc(s) of replay rows -----------------------------------------------------

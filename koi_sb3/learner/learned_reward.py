@@ -33,10 +33,10 @@ import torch as th
 from gymnasium import spaces
 
 from koi_sb3.choices import PIXEL_REWARD_FEATURES, PixelRewardFeatures, check_choice
-from koi_sb3.encoders import DrQPolicy, PixelFeatures, make_reward_features
-from koi_sb3.episode_rewards import EpisodeRewards
-from koi_sb3.pixels import PIXELS_KEY
-from koi_sb3.rewards import OTRewarder, RewardScaler
+from koi_sb3.envs.pixels import PIXELS_KEY
+from koi_sb3.learner.encoders import DrQPolicy, PixelFeatures, make_reward_features
+from koi_sb3.ot.episode import EpisodeRewards
+from koi_sb3.ot.rewards import OTRewarder, RewardScaler
 
 __all__ = ["PIXEL_REWARD_FEATURES", "LearnedOTReward", "PixelRewardFeatures", "unflatten_observations"]
 
@@ -66,7 +66,7 @@ class LearnedOTReward:
 
     Args:
         demo_observations: one ``(N_k + 1, flatdim)`` array per demo: the env's observations,
-            flattened (:func:`koi_sb3.pixels.pixel_demos` makes them from frames).
+            flattened (:func:`koi_sb3.envs.pixels.pixel_demos` makes them from frames).
         observation_space: the env's (image Box, or Dict with ``"pixels"``).
         expert_weights: one KOI marginal ``(N_k + 1,)`` per demo; None for ROT's uniform one.
         features: ``"target-encoder"`` | ``"random-encoder"`` | ``"raw"`` (see the module docstring).
@@ -105,7 +105,7 @@ class LearnedOTReward:
         self.rewarder: OTRewarder | None = None if features != "raw" else self._rewarder()
 
     def attach(self, policy: Any, num_timesteps: int = 0) -> None:
-        """Take the reward features from ``policy`` (a :class:`koi_sb3.encoders.DrQPolicy` unless ``raw``)."""
+        """Take the reward features from ``policy`` (a :class:`koi_sb3.learner.encoders.DrQPolicy` unless ``raw``)."""
         self.device = policy.device
         if self.features == "raw":
             return

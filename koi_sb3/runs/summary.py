@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from koi_sb3.run_dir import describe_cpu
+from koi_sb3.runs.run_dir import describe_cpu
 
 __all__ = ["format_steps", "pool_records", "report_steps_for", "steps_to", "summarise_runs"]
 
@@ -45,14 +45,14 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
     seeds), steps to 50% and 80% per seed, and the BC level, largest fall below it and final minus it per seed.
     ``seed_ids`` (each run's config.json ``seed``, None where it has none) and ``mean_success_per_seed`` let
     two records be compared on the seeds both have (:func:`judge_criteria`); ``cpu_per_seed`` names the CPU
-    each ran on (:func:`koi_sb3.run_dir.describe_cpu`; None for runs that did not record it), and
+    each ran on (:func:`koi_sb3.runs.run_dir.describe_cpu`; None for runs that did not record it), and
     ``bc_return_per_seed`` the step-0 evaluation's mean return (None without one): two runs whose BC
     evaluations return the same to every digit started from one BC policy, whatever CPU they ran on.
 
     Runs with no evaluation yet are left out. A run shorter than a report step repeats its last evaluation there
     (``last_step`` says how far each got).
     """
-    from koi_sb3.plots import read_run
+    from koi_sb3.runs.plots import read_run
 
     results = []
     for (task, label), run_dirs in sorted(groups.items()):

@@ -2,7 +2,7 @@
 
 A spec names the lists to cross (``[grid]``), the settings every run shares (``[fixed]``), the
 protocol preset and the output root. Every key under ``[grid]`` and ``[fixed]`` is a
-:class:`koi_sb3.config.TrainConfig` field, type-checked as ``--set`` values are::
+:class:`koi_sb3.runs.config.TrainConfig` field, type-checked as ``--set`` values are::
 
     root = "runs/sweeps/drawer"      # relative to the working directory
     protocol = "paper"               # the preset the other fields go on top of
@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from koi_sb3._files import atomic_write_text
-from koi_sb3.config import PROTOCOLS, TrainConfig, checked_field_value, config_for_protocol, config_from_json
+from koi_sb3.runs.config import PROTOCOLS, TrainConfig, checked_field_value, config_for_protocol, config_from_json
 
 __all__ = ["BACKENDS", "RunOutcome", "SweepRun", "SweepSpec", "execute_run", "load_spec", "run_status",
            "run_sweep", "setting_id", "summarise_sweep"]
@@ -220,7 +220,7 @@ def execute_run(config_data: dict[str, Any], run_dir: str) -> RunOutcome:
     A module-level function of plain arguments, so that a process pool and Ray can ship it.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from koi_sb3.pipeline import train
+    from koi_sb3.runs.pipeline import train
 
     path = Path(run_dir)
     if (path / "final_model.zip").is_file():
@@ -338,10 +338,10 @@ def _run_on_ray(todo: list[tuple[dict[str, Any], str]], address: str | None, gpu
 
 
 def summarise_sweep(spec: SweepSpec, write: bool = True) -> tuple[list[dict[str, Any]], list[tuple[SweepRun, str]]]:
-    """The summary table's records (:func:`koi_sb3.summary.summarise_runs`) over the spec's runs, and the
+    """The summary table's records (:func:`koi_sb3.runs.summary.summarise_runs`) over the spec's runs, and the
     failed runs with their error's last line. With ``write``, ROOT/summary.json and ROOT/learning_curves.png.
     """
-    from koi_sb3.summary import report_steps_for, summarise_runs
+    from koi_sb3.runs.summary import report_steps_for, summarise_runs
 
     runs = spec.runs()
     groups: dict[tuple[str, str], list[Path]] = {}
@@ -354,7 +354,7 @@ def summarise_sweep(spec: SweepSpec, write: bool = True) -> tuple[list[dict[str,
             lines = (run.run_dir / "error.txt").read_text().strip().splitlines()
             failed.append((run, lines[-1] if lines else "unknown error"))
     if write and records:
-        from koi_sb3.plots import plot_learning_curves
+        from koi_sb3.runs.plots import plot_learning_curves
 
         spec.root.mkdir(parents=True, exist_ok=True)
         labels = {run.run_dir: run.label for run in runs}

@@ -28,8 +28,8 @@ from stable_baselines3.common.policies import ContinuousCritic
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.td3.policies import Actor
 
-from koi_sb3.networks import KOIPolicy
-from koi_sb3.pixels import PIXELS_KEY
+from koi_sb3.envs.pixels import PIXELS_KEY
+from koi_sb3.learner.networks import KOIPolicy
 
 __all__ = ["DrQEncoder", "DrQPolicy", "PixelFeatures", "is_pixel_space", "make_reward_features"]
 
@@ -124,7 +124,7 @@ class PixelFeatures(BaseFeaturesExtractor):
 
 
 class DrQPolicy(KOIPolicy):
-    """:class:`koi_sb3.networks.KOIPolicy` on pixels: one :class:`DrQEncoder` for actor and critic,
+    """:class:`koi_sb3.learner.networks.KOIPolicy` on pixels: one :class:`DrQEncoder` for actor and critic,
     trained by the critic's loss only (the actor's optimizer leaves it out, and the actor reads it
     detached); the targets read the same online encoder, as in DrQ-v2. ``features_dim`` is the
     trunks' width (50).

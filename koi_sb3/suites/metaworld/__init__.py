@@ -1,10 +1,10 @@
 """The Meta-World suite: MT1 tasks, their scripted experts, subgoal flags and relative features.
 
-The env construction itself is :mod:`koi_sb3.metaworld_env`; this module maps a run's
+The env construction itself is :mod:`koi_sb3.suites.metaworld.env`; this module maps a run's
 config onto it (protocol, variations, evaluation draws).
 
 Example:
-    >>> from koi_sb3.config import TrainConfig
+    >>> from koi_sb3.runs.config import TrainConfig
     >>> suite = MetaWorldSuite()
     >>> suite.subgoal_flags(TrainConfig(task="drawer-open-v3"))
     ('near_object', 'success')
@@ -23,13 +23,14 @@ import gymnasium as gym
 import numpy as np
 
 from koi_sb3.demos import Demonstration, save_demos
-from koi_sb3.features import Featurizer, RelativeMetaWorldFeatures, relative_state
-from koi_sb3.metaworld_env import check_task, make_metaworld_env, record_expert_demo
-from koi_sb3.pixels import PixelObservation
+from koi_sb3.envs.pixels import PixelObservation
+from koi_sb3.ot.features import Featurizer
 from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, Suite
+from koi_sb3.suites.metaworld.env import check_task, make_metaworld_env, record_expert_demo
+from koi_sb3.suites.metaworld.features import RelativeMetaWorldFeatures, relative_state
 
 if TYPE_CHECKING:
-    from koi_sb3.config import TrainConfig
+    from koi_sb3.runs.config import TrainConfig
 
 __all__ = ["CAMERA", "TASK_FLAGS", "MetaWorldSuite", "collect_expert_demos"]
 
@@ -50,7 +51,7 @@ TASK_FLAGS: dict[str, tuple[str, ...]] = {
 
 
 class MetaWorldSuite(Suite):
-    """Meta-World v3 MT1 tasks with 39-value state observations (``koi_sb3.metaworld_env``)."""
+    """Meta-World v3 MT1 tasks with 39-value state observations (``koi_sb3.suites.metaworld.env``)."""
 
     name = "metaworld"
     protocols = ("paper", "fixed-variation")
@@ -105,7 +106,7 @@ class MetaWorldSuite(Suite):
 
     def featurizer(self, config: TrainConfig, demos: Sequence[Demonstration]) -> Featurizer | None:
         if config.obs != "state":
-            return None  # pixel runs compare the learner's features (koi_sb3.learned_rewards)
+            return None  # pixel runs compare the learner's features (koi_sb3.learner.learned_reward)
         if config.features == "relative":
             return RelativeMetaWorldFeatures.fit([d.observations for d in demos], min_std=config.feature_min_std)
         return super().featurizer(config, demos)
@@ -121,7 +122,7 @@ def collect_expert_demos(task: str, episodes: int, out: str | os.PathLike[str], 
     the expert fails within ``max_steps`` is skipped, and ``max_failures`` failures in a
     row end the search. ``action_repeat`` must be the training env's; ``full_length`` (with
     ``max_steps`` the training episode's length) keeps whole episodes where the expert is still
-    successful at the end (:func:`koi_sb3.metaworld_env.record_expert_demo`). The file is written
+    successful at the end (:func:`koi_sb3.suites.metaworld.env.record_expert_demo`). The file is written
     once, atomically, at the end.
     """
     check_task(task)

@@ -4,7 +4,7 @@
 
 * the rewards: written into the replay buffer when an episode ends, from the env wrapper's
   ``info[reward_info_key]`` (:class:`koi_sb3.KOIRewardWrapper`) or, for pixels, computed by the
-  learner on its own features (``learned_reward``: :class:`koi_sb3.learned_rewards.LearnedOTReward`);
+  learner on its own features (``learned_reward``: :class:`koi_sb3.learner.learned_reward.LearnedOTReward`);
 * the run's reward scale: fixed by the first finished episode, shared with every env, saved with
   the model (``reward_scale``) and given to a fresh env on load;
 * the demos' own transitions for RLPD's symmetric sampling (``demo_batch_fraction``);
@@ -41,14 +41,14 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import obs_as_tensor
 from torch.nn import functional as F
 
-from koi_sb3.buffers import EpisodeRewardReplayBuffer
-from koi_sb3.demo_transitions import concatenate_samples, demo_transitions, sample_rows
 from koi_sb3.demos import Demonstration
-from koi_sb3.encoders import DrQPolicy, is_pixel_space
-from koi_sb3.episode_rewards import EpisodeRewards
-from koi_sb3.learned_rewards import LearnedOTReward, unflatten_observations
-from koi_sb3.pixel_buffer import FrameStackReplayBuffer
-from koi_sb3.pixels import PIXELS_KEY, random_shift
+from koi_sb3.envs.pixels import PIXELS_KEY, random_shift
+from koi_sb3.learner.buffers import EpisodeRewardReplayBuffer
+from koi_sb3.learner.demo_transitions import concatenate_samples, demo_transitions, sample_rows
+from koi_sb3.learner.encoders import DrQPolicy, is_pixel_space
+from koi_sb3.learner.learned_reward import LearnedOTReward, unflatten_observations
+from koi_sb3.learner.pixel_buffer import FrameStackReplayBuffer
+from koi_sb3.ot.episode import EpisodeRewards
 
 __all__ = ["EpisodeRewardDDPG"]
 
@@ -267,7 +267,7 @@ class EpisodeRewardDDPG(DDPG):
         return random_shift(observations, self.augmentation_pad)
 
     def _reusing_encodings(self) -> Any:
-        """Pixels: encode each batch once per update (:meth:`koi_sb3.encoders.DrQEncoder.reuse_outputs`)."""
+        """Pixels: encode each batch once per update (:meth:`koi_sb3.learner.encoders.DrQEncoder.reuse_outputs`)."""
         if isinstance(self.policy, DrQPolicy):
             return self.policy.encoder.reuse_outputs()
         return contextlib.nullcontext()

@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium import spaces
 
 from koi_sb3.demos import Demonstration
-from koi_sb3.pixels import render_frame
+from koi_sb3.envs.pixels import render_frame
 
 __all__ = ["RecordedDemos", "check_spaces_match", "demos_from_minari", "demos_from_robomimic", "load_policy",
            "record_policy_demos"]

@@ -29,9 +29,9 @@ import numpy as np
 from gymnasium import spaces
 
 from koi_sb3.demos import Demonstration
-from koi_sb3.episode_rewards import REWARD_INFO_KEY, EpisodeRewards
-from koi_sb3.features import Featurizer
-from koi_sb3.rewards import OTRewarder, RewardScaler
+from koi_sb3.ot.episode import REWARD_INFO_KEY, EpisodeRewards
+from koi_sb3.ot.features import Featurizer
+from koi_sb3.ot.rewards import OTRewarder, RewardScaler
 
 __all__ = ["KOIRewardWrapper"]
 
@@ -41,24 +41,24 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
 
     Args:
         env: any gymnasium env with a Box (vectors, or images such as
-            :class:`koi_sb3.pixels.PixelObservation`'s, flattened) or flattenable (Dict, Tuple)
+            :class:`koi_sb3.envs.pixels.PixelObservation`'s, flattened) or flattenable (Dict, Tuple)
             observation space.
         demos: demonstrations; their ``observations`` must be the env's observations,
             flattened (``reshape(-1)`` for a Box, ``gymnasium.spaces.flatten`` otherwise;
-            :func:`koi_sb3.pixels.pixel_demos` makes them from frames). On images the cosine
+            :func:`koi_sb3.envs.pixels.pixel_demos` makes them from frames). On images the cosine
             compares raw pixel values; the pixel learner's reward on learned features is
-            :class:`koi_sb3.learned_rewards.LearnedOTReward` instead.
+            :class:`koi_sb3.learner.learned_reward.LearnedOTReward` instead.
         expert_weights: one marginal ``(N_k + 1,)`` per demo (e.g. ``KeyStates.weights``);
             None gives ROT's uniform marginal.
         featurizer: ``(T, d) -> (T, f)`` applied to agent and expert states alike
-            (e.g. :class:`koi_sb3.features.Standardizer`); raw observations when None.
+            (e.g. :class:`koi_sb3.ot.features.Standardizer`); raw observations when None.
         reward_scale: a :class:`RewardScaler`, a fixed float scale, or None for the
             default (auto: the first episode sums to -10).
         step_reward: what each step returns during the episode: ``"zero"`` or the env's ``"env"`` reward.
         reg, max_iter: Sinkhorn settings (0.01 and 100 in the public code).
         info_key: where the episode result goes in the final step's info.
 
-    The final step's ``info[info_key]`` holds a :class:`koi_sb3.episode_rewards.EpisodeRewards`:
+    The final step's ``info[info_key]`` holds a :class:`koi_sb3.ot.episode.EpisodeRewards`:
     ``rewards`` ``(T,)`` (scaled, one per step of the episode), ``raw_rewards`` (unscaled),
     ``scale``, ``demo_index`` (the best-matching demo) and ``total_cost``.
     """

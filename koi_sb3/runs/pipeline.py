@@ -1,13 +1,13 @@
 """The `koi-sb3 train` pipeline on any suite: demos, key states, BC, fine-tuning, evaluation.
 
 The suite (:mod:`koi_sb3.suites`) supplies the env and the demos' expert; the run
-directory (:mod:`koi_sb3.run_dir`) holds every file; evaluation and checkpoints are
-:mod:`koi_sb3.evaluation` and :mod:`koi_sb3.callbacks`. Everything a run can check is
+directory (:mod:`koi_sb3.runs.run_dir`) holds every file; evaluation and checkpoints are
+:mod:`koi_sb3.runs.evaluation` and :mod:`koi_sb3.runs.callbacks`. Everything a run can check is
 checked before it writes anything.
 
 Example (the key states a method uses, on a small synthetic demo):
     >>> import numpy as np
-    >>> from koi_sb3.config import TrainConfig
+    >>> from koi_sb3.runs.config import TrainConfig
     >>> demo = Demonstration(np.cumsum(np.ones((41, 2)), axis=0), np.zeros((40, 1)),
     ...                      infos={"success": (np.arange(40) >= 30).astype(float)})
     >>> make_semantic_source("info", flags=("success",))
@@ -33,11 +33,11 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-from koi_sb3.algorithm import KOIDDPG
-from koi_sb3.callbacks import Checkpointer, PeriodicEvaluation, ProgressCallback
-from koi_sb3.config import TrainConfig
+from koi_sb3.learner.algorithm import KOIDDPG
+from koi_sb3.runs.callbacks import Checkpointer, PeriodicEvaluation, ProgressCallback
+from koi_sb3.runs.config import TrainConfig
 from koi_sb3.demos import Demonstration, load_demos
-from koi_sb3.evaluation import (
+from koi_sb3.runs.evaluation import (
     EvaluationResult,
     drop_evaluations_after,
     last_evaluation,
@@ -53,10 +53,10 @@ from koi_sb3.keystates import (
     compute_key_states,
     save_key_states,
 )
-from koi_sb3.learned_rewards import LearnedOTReward
-from koi_sb3.pixels import pixel_demos
-from koi_sb3.rewards import RewardScaler
-from koi_sb3.run_dir import (
+from koi_sb3.learner.learned_reward import LearnedOTReward
+from koi_sb3.envs.pixels import pixel_demos
+from koi_sb3.ot.rewards import RewardScaler
+from koi_sb3.runs.run_dir import (
     CHECKPOINT,
     REPLAY_BUFFER,
     STATE,
@@ -70,7 +70,7 @@ from koi_sb3.run_dir import (
     write_final_model,
 )
 from koi_sb3.suites import Suite, get_suite
-from koi_sb3.wrapper import KOIRewardWrapper
+from koi_sb3.envs.wrapper import KOIRewardWrapper
 
 __all__ = ["TrainResult", "build_learned_reward", "build_model", "build_reward_env", "build_training_env",
            "check_demos_fit", "collect_demos", "describe_key_states", "key_states_for", "learner_env",
@@ -118,7 +118,7 @@ def make_semantic_source(name: str, *, flags: Sequence[str] = (), indices: Seque
     if name == "uvd":
         return UVDSemantic()
     if name == "vlm":
-        from koi_sb3.vlm import VLMSemantic, VLMSettings
+        from koi_sb3.keystates.vlm import VLMSemantic, VLMSettings
 
         options = dict(vlm or {})
         if not options.get("model"):
@@ -188,7 +188,7 @@ def describe_key_states(key_states: Sequence[KeyStates]) -> str:
 
     Example:
         >>> import numpy as np
-        >>> from koi_sb3.config import TrainConfig
+        >>> from koi_sb3.runs.config import TrainConfig
         >>> success = (np.arange(40) >= 30).astype(float)
         >>> demo = Demonstration(np.zeros((41, 2)), np.zeros((40, 1)), infos={"is_success": success})
         >>> describe_key_states(key_states_for(TrainConfig(suite="gymnasium", task="Pendulum-v1"), [demo]))
@@ -213,7 +213,7 @@ def learner_inputs(config: TrainConfig) -> Callable[[np.ndarray], np.ndarray]:
     """The map from the suite's observations ``(..., d)`` to what the actor and critic see (``policy_inputs``).
 
     Example:
-        >>> from koi_sb3.config import TrainConfig
+        >>> from koi_sb3.runs.config import TrainConfig
         >>> learner_inputs(TrainConfig(policy_inputs="relative"))(np.zeros(39)).shape
         (11,)
     """
@@ -421,7 +421,7 @@ def _start_run(run_dir: Path, config: TrainConfig, overwrite: bool = False
         raise FileNotFoundError(f"demo file {demo_path} does not exist (`demos`)")
     if not demo_path.is_file() and not suite.has_expert:
         raise ValueError(f"suite {suite.name} has no scripted expert for {config.task!r}: record demos from a policy "
-                         "or a dataset first (`koi-sb3 collect`, koi_sb3.demo_sources) and set `demos`")
+                         "or a dataset first (`koi-sb3 collect`, koi_sb3.envs.demo_sources) and set `demos`")
     key_states: list[KeyStates] | None = None
     if demo_path.is_file():  # everything is checked before the run directory is touched
         demos = _check_demos(suite, config, load_demos(demo_path), demo_path)
