@@ -10,9 +10,9 @@ def test_readme_api_example_runs(tmp_path, monkeypatch):
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
     assert len(blocks) == 1
     code = blocks[0]
-    assert "model.learn(10_000, progress_bar=True)" in code and "pretrain_bc(steps=2000, progress_bar=True)" in code
-    code = code.replace("model.learn(10_000", "model.learn(400").replace("pretrain_bc(steps=2000",
+    assert "model.learn(10_000, progress_bar=True)" in code and "pretrain_bc(steps=20_000, progress_bar=True)" in code
+    code = code.replace("model.learn(10_000", "model.learn(400").replace("pretrain_bc(steps=20_000",
                                                                          "pretrain_bc(steps=50")
     monkeypatch.chdir(tmp_path)
     exec(compile(code, str(README), "exec"), {})
-    assert (tmp_path / "koi_drawer_open.zip").exists()
+    assert (tmp_path / "koi_door_unlock.zip").exists() and (tmp_path / "demos" / "door-unlock.npz").exists()

@@ -81,7 +81,9 @@ __all__ = ["TrainResult", "build_learned_reward", "build_model", "build_reward_e
 
 def collect_demos(config: TrainConfig, out: str | os.PathLike[str], episodes: int | None = None
                   ) -> list[Demonstration]:
-    """Record ``episodes`` (default ``config.num_demos``) demos with the suite's expert into ``out``."""
+    """Record ``episodes`` (default ``config.num_demos``) demos with the suite's expert into ``out`` (its folder is
+    created)."""
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
     return get_suite(config.suite).record_expert_demos(config, episodes or config.num_demos, out)
 
 
