@@ -24,8 +24,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from koi_sb3.runs import config as config_module
 from koi_sb3.learner.presets import LEARNER_SETTINGS
+from koi_sb3.runs import config as config_module
 from koi_sb3.runs.config import TrainConfig, checked_field_value, config_for_protocol
 
 # Known third-party warnings that say nothing about a user's run: gymnasium's passive checker on
