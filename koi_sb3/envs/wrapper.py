@@ -55,7 +55,8 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         reward_scale: a :class:`RewardScaler`, a fixed float scale, or None for the
             default (auto: the first episode sums to -10).
         step_reward: what each step returns during the episode: ``"zero"`` or the env's ``"env"`` reward.
-        reg, max_iter: Sinkhorn settings (0.01 and 100 in the public code).
+        reg: Sinkhorn's entropic regularisation (0.01 in the public code).
+        max_iter: Sinkhorn's iterations (100 in the public code).
         info_key: where the episode result goes in the final step's info.
 
     The final step's ``info[info_key]`` holds a :class:`koi_sb3.ot.episode.EpisodeRewards`:

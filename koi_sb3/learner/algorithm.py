@@ -93,19 +93,23 @@ class KOIDDPG(EpisodeRewardDDPG):
     """DDPG for online imitation from a behaviour-cloned start (the paper's learning paradigm).
 
     Args:
-        policy, env: as in SB3's DDPG; wrap the env in :class:`koi_sb3.KOIRewardWrapper`.
+        policy: as in SB3's DDPG (``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"``).
+        env: as in SB3's DDPG; wrap it in :class:`koi_sb3.KOIRewardWrapper`.
         demos: demonstrations for BC pretraining and the BC regulariser.
         learner: the preset (``"koi"`` or ``"paper"``, :mod:`koi_sb3.learner.presets`) that every hyperparameter
             left at None takes its value from, for this env's kind of observation; ``learner_settings`` holds
             what was resolved, :data:`koi_sb3.learner.presets.LEARNER_SETTINGS` what each setting does.
         success_bonus: added to each step's reward in a successful episode (the paper's LIBERO: 5).
-        reward_info_key, learned_reward: where the OT rewards come from (:mod:`koi_sb3.learner.episode_learning`).
+        reward_info_key: the info key the env wrapper puts each episode's rewards under; None when the
+            learner computes them (``learned_reward``).
+        learned_reward: OT rewards on the learner's own features, for pixels
+            (:class:`koi_sb3.learner.learned_reward.LearnedOTReward`).
         policy_kwargs: SB3's, merged over the preset's network; Adam runs its fused kernel unless it names
             another optimizer. The rest: as in SB3's DDPG.
 
     Attributes:
-        bc_constant, bc_linear_schedule: ``lam`` of ``bc_weight_mode`` ``"constant"`` (0.9, the paper's real
-            robot) and ``"linear"`` (``(start, end, env_steps)``, the paper's linear(1, 0.1, 20000)).
+        bc_constant: ``lam`` of ``bc_weight_mode="constant"`` (0.9, the paper's real robot).
+        bc_linear_schedule: ``(start, end, env_steps)`` of ``"linear"`` (the paper's linear(1, 0.1, 20000)).
         actor_noise_std: std of the noise on the policy's action in the actor loss (``exploration_std``).
         proposals: the :class:`koi_sb3.learner.proposals.BCProposals` that pick the action that acts.
     """
