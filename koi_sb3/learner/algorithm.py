@@ -104,8 +104,7 @@ class KOIDDPG(EpisodeRewardDDPG):
             learner computes them (``learned_reward``).
         learned_reward: OT rewards on the learner's own features, for pixels
             (:class:`koi_sb3.learner.learned_reward.LearnedOTReward`).
-        policy_kwargs: SB3's, merged over the preset's network; Adam runs its fused kernel unless it names
-            another optimizer. The rest: as in SB3's DDPG.
+        policy_kwargs: SB3's, merged over the preset's network (Adam on its fused kernel). The rest: as in SB3's.
 
     Attributes:
         bc_constant: ``lam`` of ``bc_weight_mode="constant"`` (0.9, the paper's real robot).
