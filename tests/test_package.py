@@ -63,3 +63,16 @@ def test_no_module_imports_from_a_later_layer():
                 if LAYERS[target] > layer:
                     upward.append(f"{path.relative_to(package)} imports {node.module}")
     assert upward == []
+
+
+def test_the_code_stays_within_its_size_targets():
+    """benchmarks/code_counts.py --check: config fields, KOIDDPG's own parameters, class, module and function
+    lengths within their limits."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "code_counts.py"
+    result = subprocess.run([sys.executable, str(script), "--check"], capture_output=True, text=True, timeout=300,
+                            check=False)
+    assert result.returncode == 0, result.stdout
