@@ -37,7 +37,7 @@ PAPER_TASKS = ("bin-picking-v3", "button-press-topdown-v3", "door-open-v3", "doo
 
 @dataclass(frozen=True)
 class TaskVerdict:
-    """Issue 11's four criteria on one task, from :func:`summarise_runs` records (None: no record to judge).
+    """The four paper-task criteria on one task, from :func:`summarise_runs` records (None: no record to judge).
 
     ``final_at_least_bc``: KOI's final success, mean over seeds, is at least BC's (the step-0 evaluation).
     ``no_collapse``: no evaluation of any KOI seed after step 0 falls more than ``max_fall`` below its BC.
@@ -147,7 +147,7 @@ def _pairing_note(koi: Mapping[str, Any], rot: Mapping[str, Any], shared: Sequen
 def judge_criteria(records: Iterable[Mapping[str, Any]], koi_label: str, rot_label: str,
                    tasks: Sequence[str] = PAPER_TASKS, max_fall: float = 0.20, target: float = 0.80,
                    pool: bool = False) -> list[TaskVerdict]:
-    """Judge issue 11's criteria per task, KOI's runs being those labelled ``koi_label``, ROT's ``rot_label``.
+    """Judge the paper-task criteria per task, KOI's runs being those labelled ``koi_label``, ROT's ``rot_label``.
 
     Where several records share a task and label, the one with the most seeds is judged (the later one on
     a tie: one results file extending another), or with ``pool=True`` they are pooled as disjoint seeds
