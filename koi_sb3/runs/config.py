@@ -102,8 +102,9 @@ class TrainConfig:
     policy_inputs: PolicyInputs = "auto"
     """What the actor and critic see of a state observation: observation (the env's vector as it is) | relative
     (Meta-World: hand minus object, object minus goal, the gripper and the object's orientation, 11 values that do
-    not move with the task variation: koi_sb3.suites.metaworld.features.relative_state) | auto (relative for Meta-World state runs,
-    observation elsewhere). The OT reward and the key states still come from the full observation."""
+    not move with the task variation: koi_sb3.suites.metaworld.features.relative_state) | auto (relative for
+    Meta-World state runs, observation elsewhere). The OT reward and the key states still come from the full
+    observation."""
     frame_stack: int = 3
     """Frames per pixel observation (the paper's 3)."""
     image_size: int = 84
@@ -119,7 +120,8 @@ class TrainConfig:
     """The learner preset: koi (the measured default: BC proposals with a calibrated margin, RLPD's critic pieces)
     | paper (the public KOI/ROT code's learner); see koi_sb3.learner.presets."""
     learner_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Learner settings over the preset (`--set bc_alpha=0.05` goes here): any of koi_sb3.learner.presets.LEARNER_SETTINGS."""
+    """Learner settings over the preset (`--set bc_alpha=0.05` goes here): any of
+    koi_sb3.learner.presets.LEARNER_SETTINGS."""
     steps: int = 20_000
     """Online env steps of fine-tuning."""
     seed: int = 0
@@ -170,7 +172,8 @@ class TrainConfig:
     """Marginal preset: public-code (variances, uniform floor) | paper (std devs, no floor)."""
     features: Features = "relative"
     """OT features: relative (Meta-World positions relative to the object and goal, z-scored on the demos: see
-    koi_sb3.suites.metaworld.features.RelativeMetaWorldFeatures) | standardized (the observations z-scored) | raw observations."""
+    koi_sb3.suites.metaworld.features.RelativeMetaWorldFeatures) | standardized (the observations z-scored) | raw
+    observations."""
     feature_min_std: float = 0.05
     """Floor of the standardiser's per-dimension std (observation units)."""
     reward_target: float = 10.0

@@ -33,16 +33,9 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-from koi_sb3.learner.algorithm import KOIDDPG
-from koi_sb3.runs.callbacks import Checkpointer, PeriodicEvaluation, ProgressCallback
-from koi_sb3.runs.config import TrainConfig
 from koi_sb3.demos import Demonstration, load_demos
-from koi_sb3.runs.evaluation import (
-    EvaluationResult,
-    drop_evaluations_after,
-    last_evaluation,
-    record_evaluation,
-)
+from koi_sb3.envs.pixels import pixel_demos
+from koi_sb3.envs.wrapper import KOIRewardWrapper
 from koi_sb3.keystates import (
     InfoFlagSemantic,
     KeyStates,
@@ -53,9 +46,17 @@ from koi_sb3.keystates import (
     compute_key_states,
     save_key_states,
 )
+from koi_sb3.learner.algorithm import KOIDDPG
 from koi_sb3.learner.learned_reward import LearnedOTReward
-from koi_sb3.envs.pixels import pixel_demos
 from koi_sb3.ot.rewards import RewardScaler
+from koi_sb3.runs.callbacks import Checkpointer, PeriodicEvaluation, ProgressCallback
+from koi_sb3.runs.config import TrainConfig
+from koi_sb3.runs.evaluation import (
+    EvaluationResult,
+    drop_evaluations_after,
+    last_evaluation,
+    record_evaluation,
+)
 from koi_sb3.runs.run_dir import (
     CHECKPOINT,
     REPLAY_BUFFER,
@@ -70,7 +71,6 @@ from koi_sb3.runs.run_dir import (
     write_final_model,
 )
 from koi_sb3.suites import Suite, get_suite
-from koi_sb3.envs.wrapper import KOIRewardWrapper
 
 __all__ = ["TrainResult", "build_learned_reward", "build_model", "build_reward_env", "build_training_env",
            "check_demos_fit", "collect_demos", "describe_key_states", "key_states_for", "learner_env",
