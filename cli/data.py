@@ -192,7 +192,7 @@ def _minari_demos(dataset: str, episodes: int | None, config: TrainConfig | None
 @friendly_errors
 def keystates(
     demo: Annotated[Path, typer.Argument(help="Demo file (.npz) from `koi-sb3 collect`.")],
-    semantic: Annotated[str, typer.Option(help=HELP["semantic"])] = "auto",
+    semantic: Annotated[str | None, typer.Option(help=HELP["semantic"] + " Default: auto.")] = None,
     motion: Annotated[str | None, typer.Option(help="Motion source: flow | uniform | state | none (default: flow, "
                                                "state for a demo without frames).")] = None,
     task: Annotated[str | None, typer.Option(help="Meta-World task (picks the default info flags).")] = None,
@@ -204,7 +204,7 @@ def keystates(
                                                    "(default: the suite's for the task; is_success for --env).")]
     = None,
     every: Annotated[int, typer.Option(help="Spacing for --semantic uniform.")] = 10,
-    marginal: Annotated[str, typer.Option(help=HELP["marginal"])] = "public-code",
+    marginal: Annotated[str | None, typer.Option(help=HELP["marginal"] + " Default: public-code.")] = None,
     model: Annotated[str | None, typer.Option(help=HELP["vlm_model"])] = None,
     base_url: Annotated[str | None, typer.Option(help=HELP["vlm_base_url"])] = None,
     api_key: Annotated[str | None, typer.Option(help="API key for --semantic vlm (never saved or printed).")]
@@ -220,8 +220,8 @@ def keystates(
 
     suite_name, task_name = resolve_env(task, env, suite)
     assert task_name is not None
-    # Typer gives strings; TrainConfig checks each named choice (and says which are accepted).
-    options: dict[str, Any] = {"semantic": semantic, "marginal": marginal, "motion": motion}
+    given = {"semantic": semantic, "marginal": marginal, "motion": motion}  # TrainConfig checks them; None: its default
+    options: dict[str, Any] = {key: value for key, value in given.items() if value is not None}
     config = TrainConfig(suite=suite_name, task=task_name, semantic_flags=parse_names(flags), vlm_model=model,
                          vlm_base_url=base_url, vlm_subgoals=parse_subgoals(subgoals), **options)
     chosen_suite = get_suite(suite_name)

@@ -43,11 +43,11 @@ Protocol = Annotated[str | None, typer.Option(help="paper (Meta-World's default:
                                               " | libero")]
 Out = Annotated[Path | None, typer.Option(help="Run directory (default runs/TASK/METHOD/seedS).")]
 Demos = Annotated[Path | None, typer.Option(help=HELP["demos"] + " Needed with --env (`koi-sb3 collect`).")]
-Semantic = Annotated[str, typer.Option(help=HELP["semantic"])]
+Semantic = Annotated[str | None, typer.Option(help=HELP["semantic"] + " Default: auto.")]
 Indices = Annotated[str | None, typer.Option(help=HELP["semantic_indices"])]
 Flags = Annotated[str | None, typer.Option("--subgoal-keys", "--flags", help=HELP["semantic_flags"])]
 Motion = Annotated[str | None, typer.Option(help=HELP["motion"])]
-Marginal = Annotated[str, typer.Option(help=HELP["marginal"])]
+Marginal = Annotated[str | None, typer.Option(help=HELP["marginal"] + " Default: public-code.")]
 VLMModel = Annotated[str | None, typer.Option("--model", help=HELP["vlm_model"])]
 BaseURL = Annotated[str | None, typer.Option(help=HELP["vlm_base_url"])]
 Subgoals = Annotated[str | None, typer.Option(help="Semicolon-separated subgoals for --semantic vlm.")]
@@ -56,7 +56,7 @@ BCWeightMode = Annotated[str | None, typer.Option(help=HELP["bc_weight_mode"])]
 EvalEvery = Annotated[int | None, typer.Option(help=HELP["eval_every"] + " Default: the protocol's.")]
 EvalEpisodes = Annotated[int | None, typer.Option(help=HELP["eval_episodes"] + " Default: the protocol's.")]
 PaperNetwork = Annotated[bool, typer.Option(help="Use the paper's 1024-unit layers (about 5x slower).")]
-Learner = Annotated[str, typer.Option(help=HELP["learner"])]
+Learner = Annotated[str | None, typer.Option(help=HELP["learner"] + " Default: koi.")]
 Obs = Annotated[str, typer.Option(help="state | pixels (the paper's 84x84 frames, a stack of 3, DrQ-v2 encoder, OT on "
                                        "the learner's features) | pixels+state (a Dict of both). Pixel runs need "
                                        "demos with frames (`koi-sb3 collect` records them).")]
@@ -74,11 +74,11 @@ KeepBuffer = Annotated[bool, typer.Option(help="Keep the replay buffer (about 10
 def train(
     task: Task = None, env: EnvOption = None, suite: SuiteOption = None, env_kwargs: EnvKwargsOption = None,
     success_key: SuccessKeyOption = None, method: Method = None, steps: Steps = None, seed: Seed = 0,
-    protocol: Protocol = None, out: Out = None, demos: Demos = None, semantic: Semantic = "auto",
-    indices: Indices = None, flags: Flags = None, motion: Motion = None, marginal: Marginal = "public-code",
+    protocol: Protocol = None, out: Out = None, demos: Demos = None, semantic: Semantic = None,
+    indices: Indices = None, flags: Flags = None, motion: Motion = None, marginal: Marginal = None,
     model: VLMModel = None, base_url: BaseURL = None, subgoals: Subgoals = None, bc_steps: BCSteps = None,
     bc_weight_mode: BCWeightMode = None, eval_every: EvalEvery = None, eval_episodes: EvalEpisodes = None,
-    paper_network: PaperNetwork = False, learner: Learner = "koi", obs: Obs = "state", setting: Settings = None,
+    paper_network: PaperNetwork = False, learner: Learner = None, obs: Obs = "state", setting: Settings = None,
     dry_run: DryRun = False, resume: Resume = False, overwrite: Overwrite = False, keep_buffer: KeepBuffer = False,
 ) -> None:
     """Collect (or load) demos, compute key states, BC-pretrain, fine-tune with KOIDDPG, evaluate, plot."""
@@ -89,14 +89,16 @@ def train(
         raise ValueError(f"unknown --protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     suite_name, task_name = resolve_env(task, env, suite)
     assert task_name is not None
+    # Options left out take TrainConfig's (or the protocol's) defaults: a default lives in one place.
     given = {"bc_steps": bc_steps, "bc_weight_mode": bc_weight_mode, "eval_every": eval_every,
-             "eval_episodes": eval_episodes, **({"net_arch": (1024, 1024)} if paper_network else {})}
+             "eval_episodes": eval_episodes, "semantic": semantic, "marginal": marginal, "learner": learner,
+             **({"net_arch": (1024, 1024)} if paper_network else {})}
     config = env_config(
         suite_name, task_name, env_kwargs, success_key, protocol, method=method or "koi",
         steps=20_000 if steps is None else steps, seed=seed, demos=str(demos) if demos else None,
-        semantic=semantic, semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags),
-        motion=motion, marginal=marginal, vlm_model=model, vlm_base_url=base_url,
-        vlm_subgoals=parse_subgoals(subgoals), obs=obs, learner=learner, keep_replay_buffer=keep_buffer,
+        semantic_indices=parse_ints(indices, "--indices"), semantic_flags=parse_names(flags),
+        motion=motion, vlm_model=model, vlm_base_url=base_url,
+        vlm_subgoals=parse_subgoals(subgoals), obs=obs, keep_replay_buffer=keep_buffer,
         **{key: value for key, value in given.items() if value is not None})
     overrides = dict(parse_setting(s) for s in setting or [])
     config = with_settings(config, **overrides) if overrides else config

@@ -74,12 +74,12 @@ def autocast(device: th.device, precision: str) -> Iterator[None]:
         yield
 
 
-def resolve_torch_threads(requested: int | None, pixels: bool) -> int | None:
+def resolve_torch_threads(requested: int, pixels: bool) -> int | None:
     """The CPU threads torch should use, or None to leave torch's own setting alone.
 
     ``requested``: a count (>= 1) as given; 0 (auto): one for state observations, whose small
     networks lose more to a second thread's waits than they gain (13-16x slower beside a busy
-    core, docs/benchmarks.md), torch's default (a thread per core) for pixels; None: torch's setting.
+    core, docs/benchmarks.md), and None (torch's default, a thread per core) for pixels.
 
     Example:
         >>> resolve_torch_threads(0, pixels=False), resolve_torch_threads(0, pixels=True)
@@ -87,8 +87,6 @@ def resolve_torch_threads(requested: int | None, pixels: bool) -> int | None:
         >>> resolve_torch_threads(4, pixels=True)
         4
     """
-    if requested is None:
-        return None
     if requested < 0:
         raise ValueError(f"`torch_threads` must be >= 0 (0: auto) or None, got {requested}")
     if requested > 0:
