@@ -228,7 +228,7 @@ def keystates(
     chosen_suite.check_task(task_name)
     demos = load_demos(demo)
     vlm = {"model": model, "base_url": base_url, "api_key": api_key, "subgoals": parse_subgoals(subgoals)}
-    subgoal_flags = chosen_suite.subgoal_flags(config)
+    subgoal_flags = chosen_suite.subgoal_flags(config, demos)
     semantic_name, why = resolve_semantic(config.semantic, subgoal_flags, demos)
     source = make_semantic_source(semantic_name, flags=subgoal_flags,
                                   indices=parse_ints(indices, "--indices"), every=every, vlm=vlm,

@@ -169,7 +169,7 @@ def key_states_for(config: TrainConfig, demos: Sequence[Demonstration]) -> list[
     """
     semantic_name, motion = config.key_state_recipe()
     suite = get_suite(config.suite)
-    flags = suite.subgoal_flags(config)
+    flags = suite.subgoal_flags(config, demos)
     chosen = None
     if semantic_name is not None:
         semantic_name, chosen = resolve_semantic(semantic_name, flags, demos)

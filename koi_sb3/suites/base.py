@@ -97,8 +97,8 @@ class Suite(abc.ABC):
         raise ValueError(f"suite {self.name} has no scripted expert for {config.task!r}: record demos from a policy "
                          "or a dataset first (koi_sb3.envs.demo_sources) and set `demos`")
 
-    def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
-        """The info flags that mark subgoals of ``config.task`` for ``semantic=info``."""
+    def subgoal_flags(self, config: TrainConfig, demos: Sequence[Demonstration]) -> tuple[str, ...]:
+        """The info flags that mark subgoals of ``config.task`` in ``demos``, for ``semantic=info``."""
         return tuple(config.semantic_flags) or ("is_success",)
 
     def task_description(self, task: str) -> str:

@@ -25,6 +25,7 @@ import io
 import logging
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -267,7 +268,7 @@ class LiberoSuite(Suite):
         return collect_expert_demos(config.task, episodes, out, image_size=config.image_size,
                                     max_steps=config.max_episode_steps or 200)
 
-    def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
+    def subgoal_flags(self, config: TrainConfig, demos: Sequence[Demonstration]) -> tuple[str, ...]:
         if config.semantic_flags:
             return tuple(config.semantic_flags)
         return ("grasped", "above_target", "is_success") if config.task in TASK_SPECS else ("is_success",)

@@ -6,7 +6,8 @@ config onto it (protocol, variations, evaluation draws).
 Example:
     >>> from koi_sb3.runs.config import TrainConfig
     >>> suite = MetaWorldSuite()
-    >>> suite.subgoal_flags(TrainConfig(task="drawer-open-v3"))
+    >>> demo = collect_expert_demos("drawer-open-v3", 1, "/tmp/drawer-open-demo.npz", render=False)
+    >>> suite.subgoal_flags(TrainConfig(task="drawer-open-v3"), demo)
     ('near_object', 'success')
     >>> suite.make_env(TrainConfig(task="drawer-open-v3")).observation_space.shape
     (39,)
@@ -14,6 +15,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -27,27 +29,51 @@ from koi_sb3.envs.pixels import PixelObservation
 from koi_sb3.ot.features import Featurizer
 from koi_sb3.suites.base import EVALUATION_SEED_OFFSET, Suite
 from koi_sb3.suites.metaworld.env import check_task, make_metaworld_env, record_expert_demo
-from koi_sb3.suites.metaworld.features import RelativeMetaWorldFeatures, relative_state
+from koi_sb3.suites.metaworld.features import SECOND_OBJECT_TASKS, RelativeMetaWorldFeatures, relative_state
 
 if TYPE_CHECKING:
     from koi_sb3.runs.config import TrainConfig
 
-__all__ = ["CAMERA", "TASK_FLAGS", "MetaWorldSuite", "collect_expert_demos"]
+__all__ = ["CAMERA", "INFO_SIGNALS", "MetaWorldSuite", "collect_expert_demos", "progress_flags"]
 
 # The camera of pixel observations and of demo frames. The paper does not name one; corner2 is
 # the camera of metaworld's own examples and shows every paper task's object (rendered upright).
 CAMERA = "corner2"
 
-# Simulator signals that mark subgoals of the paper's tasks for the offline "info" source.
-# (`grasp_success` is already true at the first step of most tasks, so it only marks bin-picking.)
-TASK_FLAGS: dict[str, tuple[str, ...]] = {
-    "bin-picking-v3": ("near_object", "grasp_success", "success"),
-    "button-press-topdown-v3": ("near_object", "success"),
-    "door-open-v3": ("success",),
-    "door-unlock-v3": ("near_object", "success"),
-    "drawer-close-v3": ("success",),
-    "drawer-open-v3": ("near_object", "success"),
-}
+# The signals every v3 task's info dict gives, in the order a task reaches them.
+INFO_SIGNALS: tuple[str, ...] = ("near_object", "grasp_success", "success")
+
+
+def progress_flags(demos: Sequence[Demonstration], signals: Sequence[str] = INFO_SIGNALS) -> tuple[str, ...]:
+    """The info signals that mark the subgoals the ``demos`` reach: those false at every demo's first step and
+    true at a later one, ordered by when they first turn true; ``success`` is always one.
+
+    A signal already true at the start marks nothing (``grasp_success`` is true from the first step on the tasks
+    without a grasp, ``near_object`` where the hand starts near the object). Demos that record none of the
+    signals give ``("success",)``, which :func:`koi_sb3.runs.pipeline.resolve_semantic` then turns into ``uvd``.
+
+    Example:
+        >>> import numpy as np
+        >>> infos = {"near_object": np.array([0, 1, 1, 1]), "grasp_success": np.array([1, 1, 1, 1]),
+        ...          "success": np.array([0, 0, 0, 1])}
+        >>> demo = Demonstration(np.zeros((5, 39)), np.zeros((4, 4)), infos=infos)
+        >>> progress_flags([demo])
+        ('near_object', 'success')
+    """
+    first_true: dict[str, list[int]] = {}
+    for signal in signals:
+        steps = []
+        for demo in demos:
+            values = np.asarray(demo.infos.get(signal, ())) > 0
+            if values.size < 2 or values[0] or not values.any():
+                break
+            steps.append(int(np.argmax(values)))
+        else:
+            if demos:
+                first_true[signal] = steps
+    first_true.pop("success", None)
+    ordered = sorted(first_true, key=lambda s: (float(np.median(first_true[s])), signals.index(s)))
+    return (*ordered, "success")
 
 
 class MetaWorldSuite(Suite):
@@ -87,7 +113,10 @@ class MetaWorldSuite(Suite):
 
     def input_map(self, config: TrainConfig) -> Callable[[np.ndarray], np.ndarray] | None:
         relative = config.policy_inputs == "relative" or (config.policy_inputs == "auto" and config.obs == "state")
-        return relative_state if relative else None
+        if not relative:
+            return None
+        return functools.partial(relative_state, second_object=True) if config.task in SECOND_OBJECT_TASKS \
+            else relative_state
 
     def record_expert_demos(self, config: TrainConfig, episodes: int,
                             out: str | os.PathLike[str]) -> list[Demonstration]:
@@ -98,8 +127,9 @@ class MetaWorldSuite(Suite):
                                     action_repeat=config.action_repeat, image_size=config.image_size,
                                     full_length=full)
 
-    def subgoal_flags(self, config: TrainConfig) -> tuple[str, ...]:
-        return tuple(config.semantic_flags) or TASK_FLAGS.get(config.task, ("success",))
+    def subgoal_flags(self, config: TrainConfig, demos: Sequence[Demonstration]) -> tuple[str, ...]:
+        """``semantic_flags`` where given, else the signals the demos reach (:func:`progress_flags`)."""
+        return tuple(config.semantic_flags) or progress_flags(demos)
 
     def task_description(self, task: str) -> str:
         return task.removesuffix("-v3").replace("-", " ")
@@ -108,7 +138,8 @@ class MetaWorldSuite(Suite):
         if config.obs != "state":
             return None  # pixel runs compare the learner's features (koi_sb3.learner.learned_reward)
         if config.features == "relative":
-            return RelativeMetaWorldFeatures.fit([d.observations for d in demos], min_std=config.feature_min_std)
+            return RelativeMetaWorldFeatures.fit([d.observations for d in demos], min_std=config.feature_min_std,
+                                                 second_object=config.task in SECOND_OBJECT_TASKS)
         return super().featurizer(config, demos)
 
 
