@@ -89,8 +89,10 @@ def reward(
     env: Annotated[str | None, typer.Option("--env", help="A gymnasium env: compare with its training features "
                                             "(z-scored observations).")] = None,
     raw_features: Annotated[bool, typer.Option(help="Compare raw observations instead.")] = False,
+    reward: Annotated[str, typer.Option(help="The sequence-matching reward: ot | temporal-ot | dtw | orca | "
+                                        "pwil.")] = "ot",
 ) -> None:
-    """The OT plan as a heatmap and the per-step rewards of ROLLOUT, KOI beside ROT."""
+    """The matching as a heatmap and the per-step rewards of ROLLOUT, KOI's marginal beside ROT's."""
     from koi_sb3.demos import load_demos
     from koi_sb3.keystates import key_states_path, load_key_states
     from koi_sb3.ot.features import Standardizer
@@ -113,7 +115,7 @@ def reward(
         featurizer = chosen.featurizer(config, demos)
     elif not raw_features:
         featurizer = Standardizer.fit([d.observations for d in demos])
-    results = plot_reward_comparison(demos[0], rollouts[0], keys[0].weights, out, featurizer)
+    results = plot_reward_comparison(demos[0], rollouts[0], keys[0].weights, out, featurizer, reward)
     table = Table("marginal", "summed reward", "total cost")
     for name, result in results.items():
         table.add_row(name, f"{result.rewards.sum():.4f}", f"{result.total_cost:.4f}")

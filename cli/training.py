@@ -57,6 +57,8 @@ EvalEvery = Annotated[int | None, typer.Option(help=HELP["eval_every"] + " Defau
 EvalEpisodes = Annotated[int | None, typer.Option(help=HELP["eval_episodes"] + " Default: the protocol's.")]
 PaperNetwork = Annotated[bool, typer.Option(help="Use the paper's 1024-unit layers (about 5x slower).")]
 Learner = Annotated[str | None, typer.Option(help=HELP["learner"] + " Default: koi.")]
+Reward = Annotated[str | None, typer.Option(help=HELP["reward"] + " Default: ot. Its parameters: --set "
+                                                 "'reward_kwargs={\"mask_k\": 5}'.")]
 Obs = Annotated[str, typer.Option(help="state | pixels (the paper's 84x84 frames, a stack of 3, DrQ-v2 encoder, OT on "
                                        "the learner's features) | pixels+state (a Dict of both). Pixel runs need "
                                        "demos with frames (`koi-sb3 collect` records them).")]
@@ -78,7 +80,8 @@ def train(
     indices: Indices = None, flags: Flags = None, motion: Motion = None, marginal: Marginal = None,
     model: VLMModel = None, base_url: BaseURL = None, subgoals: Subgoals = None, bc_steps: BCSteps = None,
     bc_weight_mode: BCWeightMode = None, eval_every: EvalEvery = None, eval_episodes: EvalEpisodes = None,
-    paper_network: PaperNetwork = False, learner: Learner = None, obs: Obs = "state", setting: Settings = None,
+    paper_network: PaperNetwork = False, learner: Learner = None, reward: Reward = None, obs: Obs = "state",
+    setting: Settings = None,
     dry_run: DryRun = False, resume: Resume = False, overwrite: Overwrite = False, keep_buffer: KeepBuffer = False,
 ) -> None:
     """Collect (or load) demos, compute key states, BC-pretrain, fine-tune with KOIDDPG, evaluate, plot."""
@@ -92,7 +95,7 @@ def train(
     # Options left out take TrainConfig's (or the protocol's) defaults: a default lives in one place.
     given = {"bc_steps": bc_steps, "bc_weight_mode": bc_weight_mode, "eval_every": eval_every,
              "eval_episodes": eval_episodes, "semantic": semantic, "marginal": marginal, "learner": learner,
-             **({"net_arch": (1024, 1024)} if paper_network else {})}
+             "reward": reward, **({"net_arch": (1024, 1024)} if paper_network else {})}
     config = env_config(
         suite_name, task_name, env_kwargs, success_key, protocol, method=method or "koi",
         steps=20_000 if steps is None else steps, seed=seed, demos=str(demos) if demos else None,
@@ -102,7 +105,8 @@ def train(
         **{key: value for key, value in given.items() if value is not None})
     overrides = dict(parse_setting(s) for s in setting or [])
     config = with_settings(config, **overrides) if overrides else config
-    run_dir = out or Path("runs") / path_part(config.task) / config.method / f"seed{config.seed}"
+    label = config.method if config.reward == "ot" else f"{config.method}-{config.reward}"
+    run_dir = out or Path("runs") / path_part(config.task) / label / f"seed{config.seed}"
     if resume:
         config = _config_to_resume(run_dir, task or env, method, steps, bool(setting), overwrite)
     get_suite(config.suite).check(config)

@@ -21,7 +21,7 @@ Notes:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal, SupportsFloat
 
 import gymnasium as gym
@@ -30,8 +30,9 @@ from gymnasium import spaces
 
 from koi_sb3.demos import Demonstration
 from koi_sb3.ot.episode import REWARD_INFO_KEY, EpisodeRewards
+from koi_sb3.ot.families import Rewarder, make_rewarder, sinkhorn_settings
 from koi_sb3.ot.features import Featurizer
-from koi_sb3.ot.rewards import OTRewarder, RewardScaler
+from koi_sb3.ot.rewards import RewardScaler
 
 __all__ = ["KOIRewardWrapper"]
 
@@ -55,8 +56,12 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         reward_scale: a :class:`RewardScaler`, a fixed float scale, or None for the
             default (auto: the first episode sums to -10).
         step_reward: what each step returns during the episode: ``"zero"`` or the env's ``"env"`` reward.
-        reg: Sinkhorn's entropic regularisation (0.01 in the public code).
-        max_iter: Sinkhorn's iterations (100 in the public code).
+        reward: the sequence-matching reward, a name of :data:`koi_sb3.ot.families.REWARDS`: ``ot`` (KOI's and
+            ROT's entropic OT), ``temporal-ot``, ``dtw``, ``orca`` or ``pwil``; ``expert_weights`` go to the
+            families that take a marginal.
+        reward_kwargs: the family's parameters over its defaults (``{"mask_k": 5}``).
+        reg: Sinkhorn's entropic regularisation (0.01 in the public code), for ``ot`` and ``temporal-ot``.
+        max_iter: Sinkhorn's iterations (100 in the public code), for ``ot`` and ``temporal-ot``.
         info_key: where the episode result goes in the final step's info.
 
     The final step's ``info[info_key]`` holds a :class:`koi_sb3.ot.episode.EpisodeRewards`:
@@ -73,13 +78,16 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         featurizer: Featurizer | None = None,
         reward_scale: RewardScaler | float | None = None,
         step_reward: Literal["zero", "env"] = "zero",
+        reward: str = "ot",
+        reward_kwargs: Mapping[str, Any] | None = None,
         reg: float = 0.01,
         max_iter: int = 100,
         info_key: str = REWARD_INFO_KEY,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self, demos=demos, expert_weights=expert_weights, featurizer=featurizer, reward_scale=reward_scale,
-            step_reward=step_reward, reg=reg, max_iter=max_iter, info_key=info_key)
+            step_reward=step_reward, reward=reward, reward_kwargs=reward_kwargs, reg=reg, max_iter=max_iter,
+            info_key=info_key)
         super().__init__(env)
         if len(demos) == 0:
             raise ValueError("KOIRewardWrapper needs at least one demonstration in `demos`")
@@ -104,8 +112,10 @@ class KOIRewardWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
                 )
         self.featurizer = featurizer
         # Demo features and marginals are checked here, not at the end of the first episode.
-        self.rewarder = OTRewarder([self._featurize(np.asarray(d.observations)) for d in demos], expert_weights,
-                                   reg=reg, max_iter=max_iter)
+        self.reward = reward
+        self.rewarder: Rewarder = make_rewarder(reward, [self._featurize(np.asarray(d.observations)) for d in demos],
+                                                expert_weights,
+                                                **{**sinkhorn_settings(reward, reg, max_iter), **(reward_kwargs or {})})
         self.scaler = reward_scale if isinstance(reward_scale, RewardScaler) else RewardScaler(
             fixed_scale=None if reward_scale is None else float(reward_scale))
         self.step_reward = step_reward

@@ -25,7 +25,7 @@ Example:
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -36,7 +36,8 @@ from koi_sb3.choices import PIXEL_REWARD_FEATURES, PixelRewardFeatures, check_ch
 from koi_sb3.envs.pixels import PIXELS_KEY
 from koi_sb3.learner.encoders import DrQPolicy, PixelFeatures, make_reward_features
 from koi_sb3.ot.episode import EpisodeRewards
-from koi_sb3.ot.rewards import OTRewarder, RewardScaler
+from koi_sb3.ot.families import Rewarder, make_rewarder, sinkhorn_settings
+from koi_sb3.ot.rewards import RewardScaler
 
 __all__ = ["PIXEL_REWARD_FEATURES", "LearnedOTReward", "PixelRewardFeatures", "unflatten_observations"]
 
@@ -79,7 +80,8 @@ class LearnedOTReward:
     def __init__(self, demo_observations: Sequence[np.ndarray], observation_space: spaces.Space[Any],
                  expert_weights: Sequence[np.ndarray | None] | None = None, *,
                  features: PixelRewardFeatures = "target-encoder", refresh_every: int = 10_000,
-                 reward_target: float = 10.0, reg: float = 0.01, max_iter: int = 100, seed: int = 0) -> None:
+                 reward_target: float = 10.0, reg: float = 0.01, max_iter: int = 100, seed: int = 0,
+                 reward: str = "ot", reward_kwargs: Mapping[str, Any] | None = None) -> None:
         check_choice("pixel_reward_features", features, PIXEL_REWARD_FEATURES)
         if refresh_every < 1:
             raise ValueError(f"`reward_refresh_steps` must be >= 1, got {refresh_every}")
@@ -96,13 +98,14 @@ class LearnedOTReward:
         self.features = features
         self.refresh_every = refresh_every
         self.reg, self.max_iter = reg, max_iter
+        self.reward, self.reward_kwargs = reward, dict(reward_kwargs or {})
         self.scaler = RewardScaler(target=reward_target)
         self.seed = seed
         self.device = th.device("cpu")
         self.network: th.nn.Module | None = None
         self.next_refresh = refresh_every
         self.refreshes = 0
-        self.rewarder: OTRewarder | None = None if features != "raw" else self._rewarder()
+        self.rewarder: Rewarder | None = None if features != "raw" else self._rewarder()
 
     def attach(self, policy: Any, num_timesteps: int = 0) -> None:
         """Take the reward features from ``policy`` (a :class:`koi_sb3.learner.encoders.DrQPolicy` unless ``raw``)."""
@@ -159,10 +162,13 @@ class LearnedOTReward:
                 chunks.append(network(chunk).double().cpu().numpy())
         return np.concatenate(chunks)
 
-    def _rewarder(self) -> OTRewarder:
+    def _rewarder(self) -> Rewarder:
         demos = [self.featurize(unflatten_observations(th.as_tensor(d, device=self.device), self.observation_space))
                  for d in self.demo_observations]
-        return OTRewarder(demos, self.expert_weights, reg=self.reg, max_iter=self.max_iter)
+        # Models saved before the reward families have neither attribute: theirs is OT.
+        reward, params = getattr(self, "reward", "ot"), getattr(self, "reward_kwargs", {})
+        return make_rewarder(reward, demos, self.expert_weights,
+                             **{**sinkhorn_settings(reward, self.reg, self.max_iter), **params})
 
     def episode_rewards(self, reached: Observations) -> EpisodeRewards:
         """The rewards of one episode from the ``(T, ...)`` observations its steps reached."""

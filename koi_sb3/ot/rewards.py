@@ -1,4 +1,4 @@
-"""Optimal-transport imitation rewards (numpy and POT only).
+"""Optimal-transport imitation rewards (numpy and POT only; the other families are koi_sb3.ot.families).
 
 The reward of an agent episode is the negative transport cost of its states
 under the entropic OT plan between the agent's states (uniform marginal) and
@@ -458,7 +458,9 @@ class RewardScaler:
 
     With ``fixed_scale=None`` (the paper's "reward scale factor 10"), the first
     episode fixes ``scale = target / |sum of its rewards|``, so that episode sums
-    to ``-target``; every later episode uses the same scale.
+    to ``-target``; every later episode uses the same scale. The scale is at most
+    ``MAX_SCALE``: a first episode whose rewards sum to almost nothing (ORCA's coverage
+    of an episode that covers nothing, 1e-40) would otherwise scale a good episode past float32.
 
     Example:
         >>> import numpy as np
@@ -468,6 +470,8 @@ class RewardScaler:
         >>> float(scaler(np.array([-1.0])).sum())
         -5.0
     """
+
+    MAX_SCALE = 1e6
 
     def __init__(self, target: float = 10.0, fixed_scale: float | None = None) -> None:
         if target <= 0:
@@ -481,5 +485,5 @@ class RewardScaler:
         if self.scale is None:
             total = float(np.abs(rewards.sum()))
             # A first episode with zero cost (a perfect copy) carries no scale information.
-            self.scale = self.target / total if total > 0 else 1.0
+            self.scale = min(self.target / total, self.MAX_SCALE) if total > 0 else 1.0
         return rewards * self.scale

@@ -38,6 +38,7 @@ from koi_sb3.choices import (
     check_choice,
 )
 from koi_sb3.learner.presets import LEARNER_SETTINGS, learner_settings
+from koi_sb3.ot.families import check_reward
 
 __all__ = ["CONFIG_FORMAT", "METHODS", "PROTOCOLS", "SEMANTIC_SOURCES", "TrainConfig", "checked_field_value",
            "config_for_protocol", "config_from_json", "migrate_config", "split_learner_settings", "with_settings"]
@@ -116,6 +117,12 @@ class TrainConfig:
     """Env steps between refreshes of the target-encoder reward features (the public code's 10,000)."""
     method: str = "koi"
     """koi | rot (uniform marginal) | bc (no fine-tuning) | koi-no-mcm | koi-no-sdm | koi-no-both."""
+    reward: str = "ot"
+    """The sequence-matching reward: ot (KOI's and ROT's entropic OT) | temporal-ot | dtw | orca | pwil
+    (koi_sb3.ot.families); the method's marginal goes to ot, temporal-ot and pwil, dtw and orca match every
+    demo state alike."""
+    reward_kwargs: dict[str, Any] = field(default_factory=dict)
+    """The reward family's parameters over their defaults (`--set 'reward_kwargs={"mask_k": 5}'`)."""
     learner: str = "koi"
     """The learner preset: koi (the measured default: BC proposals with a calibrated margin, RLPD's critic pieces)
     | paper (the public KOI/ROT code's learner); see koi_sb3.learner.presets."""
@@ -206,6 +213,9 @@ class TrainConfig:
         check_choice("demo_length", self.demo_length, DEMO_LENGTHS)
         check_choice("pixel_reward_features", self.pixel_reward_features, PIXEL_REWARD_FEATURES)
         check_choice("marginal preset", self.marginal, MARGINAL_PRESETS)
+        if not isinstance(self.reward_kwargs, dict):
+            raise ValueError(f"`reward_kwargs` must be a JSON object of reward parameters, got {self.reward_kwargs!r}")
+        check_reward(self.reward, self.reward_kwargs)
         if not isinstance(self.learner_kwargs, dict):
             raise ValueError(f"`learner_kwargs` must be a JSON object of learner settings, got {self.learner_kwargs!r}")
         self.resolved_learner()  # every learner rule is checked where KOIDDPG checks it

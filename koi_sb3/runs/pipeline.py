@@ -259,7 +259,8 @@ def build_reward_env(config: TrainConfig, demos: Sequence[Demonstration], key_st
     suite = get_suite(config.suite)
     scaler = RewardScaler(target=config.reward_target, fixed_scale=reward_scale)
     return KOIRewardWrapper(suite.make_env(config), demos, [k.weights for k in key_states],
-                            featurizer=suite.featurizer(config, demos), reward_scale=scaler)
+                            featurizer=suite.featurizer(config, demos), reward_scale=scaler, reward=config.reward,
+                            reward_kwargs=config.reward_kwargs)
 
 
 def observation_demos(config: TrainConfig, demos: Sequence[Demonstration],
@@ -282,7 +283,8 @@ def build_learned_reward(config: TrainConfig, demos: Sequence[Demonstration], ke
     pixel = observation_demos(config, demos, observation_space)
     return LearnedOTReward([d.observations for d in pixel], observation_space, [k.weights for k in key_states],
                            features=config.pixel_reward_features, refresh_every=config.reward_refresh_steps,
-                           reward_target=config.reward_target, seed=config.seed)
+                           reward_target=config.reward_target, seed=config.seed, reward=config.reward,
+                           reward_kwargs=config.reward_kwargs)
 
 
 def build_model(config: TrainConfig, env: Any, demos: Sequence[Demonstration],

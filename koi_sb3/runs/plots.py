@@ -23,7 +23,7 @@ import csv
 import json
 import os
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -38,7 +38,8 @@ from matplotlib.ticker import FuncFormatter
 from koi_sb3._files import atomic_path
 from koi_sb3.demos import Demonstration
 from koi_sb3.keystates import KeyStates
-from koi_sb3.ot.rewards import OTResult, ot_rewards
+from koi_sb3.ot.families import make_rewarder
+from koi_sb3.ot.rewards import OTResult
 
 __all__ = ["DIAGNOSTIC_PANELS", "PANEL_NOTES", "diagnostics_figure", "learning_curve_data", "plot_diagnostics",
            "plot_key_states", "plot_learning_curves", "plot_reward_comparison", "read_diagnostics", "read_evaluations",
@@ -73,7 +74,8 @@ PANEL_NOTES: dict[str, tuple[str, bool]] = {
 }
 
 
-def _save(figure: Any, path: str | os.PathLike[str]) -> Path:
+def save_figure(figure: Any, path: str | os.PathLike[str]) -> Path:
+    """Write ``figure`` to ``path`` as a PNG, whole or not at all, and close it."""
     path = Path(path)
     with atomic_path(path, suffix=".png") as temporary:
         figure.savefig(temporary, dpi=110, bbox_inches="tight", format="png")
@@ -183,10 +185,38 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]], out_png: st
                          out_csv: str | os.PathLike[str] | None = None,
                          label_of: Callable[[Path, dict[str, Any]], str] | None = None) -> list[dict[str, Any]]:
     """One panel per task (and metric), one line per setting: mean success rate (the return where the env reports
-    no success) +- 1 std over seeds, with the BC level (step 0) dotted."""
+    no success) +- 1 std over seeds, with the BC level (step 0) dotted. ``out_csv`` keeps the figure's rows, from
+    which :func:`learning_curve_figure` draws it again."""
     rows = learning_curve_data(run_dirs, label_of)
     if not rows:
         raise ValueError("no evaluations found in the given run directories")
+    save_figure(learning_curve_figure(rows), out_png)
+    if out_csv is not None:
+        with atomic_path(out_csv, suffix=".csv") as temporary, open(temporary, "w", newline="") as file:
+            writer = csv.DictWriter(file, fieldnames=CURVE_COLUMNS)
+            writer.writeheader()
+            writer.writerows(rows)
+    return rows
+
+
+CURVE_COLUMNS = ["task", "method", "metric", "step", "mean", "std", "seeds"]
+
+
+def read_learning_curve_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The rows :func:`plot_learning_curves` wrote to ``out_csv`` (a file without ``metric`` holds success rates)."""
+    rows = []
+    with open(path, newline="") as file:
+        for row in csv.DictReader(file):
+            rows.append({"task": row["task"], "method": row["method"], "metric": row.get("metric") or "success_rate",
+                         "step": int(float(row["step"])), "mean": float(row["mean"]), "std": float(row["std"]),
+                         "seeds": int(row["seeds"])})
+    if not rows:
+        raise ValueError(f"{path} holds no learning-curve rows (columns {', '.join(CURVE_COLUMNS)})")
+    return rows
+
+
+def learning_curve_figure(rows: Sequence[Mapping[str, Any]]) -> Any:
+    """The figure of :func:`plot_learning_curves` from its rows (``learning_curve_data`` or a saved CSV)."""
     panels = sorted({(r["task"], r["metric"]) for r in rows})
     figure, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
     for axis, (task, metric) in zip(axes[0], panels, strict=True):
@@ -211,13 +241,7 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]], out_png: st
         axis.xaxis.set_major_formatter(STEPS_FORMATTER)
         axis.grid(alpha=0.3)
         axis.legend(fontsize=8)
-    _save(figure, out_png)
-    if out_csv is not None:
-        with atomic_path(out_csv, suffix=".csv") as temporary, open(temporary, "w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=["task", "method", "metric", "step", "mean", "std", "seeds"])
-            writer.writeheader()
-            writer.writerows(rows)
-    return rows
+    return figure
 
 
 def read_diagnostics(run_dir: str | os.PathLike[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -246,7 +270,7 @@ def plot_diagnostics(run_dir: str | os.PathLike[str], out_png: str | os.PathLike
     data = read_diagnostics(run_dir)
     if not data:
         raise ValueError(f"no diagnostics logged in {run_dir}/logs (KOIDDPG logs them every diagnostics_every steps)")
-    _save(diagnostics_figure(data), out_png)
+    save_figure(diagnostics_figure(data), out_png)
     return data
 
 
@@ -290,7 +314,7 @@ def plot_key_states(demo: Demonstration, keys: KeyStates, sheet_png: str | os.Pa
             axis.imshow(demo.frames[index])
             axis.set_title(f"{kind}\nstate {index}", fontsize=8, color="C3" if kind == "semantic" else "C0")
             axis.axis("off")
-        _save(figure, sheet_png)
+        save_figure(figure, sheet_png)
     figure, axis = plt.subplots(figsize=(7, 3))
     t = np.arange(len(keys.weights))
     axis.plot(t, keys.weights, color="C3", label="KOI marginal")
@@ -305,27 +329,30 @@ def plot_key_states(demo: Demonstration, keys: KeyStates, sheet_png: str | os.Pa
         twin.plot(t, keys.motion_magnitudes, color="C0", alpha=0.5, label="motion magnitude")
         twin.set_ylabel("motion magnitude")
     axis.legend(fontsize=8, loc="upper left")
-    _save(figure, marginal_png)
+    save_figure(figure, marginal_png)
 
 
 def plot_reward_comparison(demo: Demonstration, rollout: Demonstration, koi_weights: np.ndarray,
                            out_png: str | os.PathLike[str],
-                           featurizer: Callable[[np.ndarray], np.ndarray] | None = None) -> dict[str, OTResult]:
-    """OT plans and per-step rewards of one rollout under KOI (key-state marginal) and ROT (uniform)."""
+                           featurizer: Callable[[np.ndarray], np.ndarray] | None = None,
+                           reward: str = "ot") -> dict[str, OTResult]:
+    """The matchings and per-step rewards of one rollout under KOI's key-state marginal and ROT's uniform one, with
+    the sequence-matching ``reward`` (:data:`koi_sb3.ot.families.REWARDS`; dtw and orca take no marginal)."""
     def featurize(x: np.ndarray) -> np.ndarray:
         return featurizer(x) if featurizer is not None else x
 
     agent, expert = featurize(rollout.observations[1:]), featurize(demo.observations)
-    results = {"KOI": ot_rewards(agent, expert, koi_weights), "ROT": ot_rewards(agent, expert)}
+    results = {"KOI": make_rewarder(reward, [expert], [koi_weights])(agent).result,
+               "ROT": make_rewarder(reward, [expert])(agent).result}
     figure, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     for axis, (name, result) in zip(axes[:2], results.items(), strict=True):
         image = axis.imshow(result.plan * len(agent), aspect="auto", cmap="viridis", origin="lower")
-        axis.set(title=f"{name} plan (x T), total cost {result.total_cost:.3f}", xlabel="demo state",
+        axis.set(title=f"{name} {reward} matching (x T), cost {result.total_cost:.3f}", xlabel="demo state",
                  ylabel="agent step")
         figure.colorbar(image, ax=axis)
     for name, result in results.items():
         axes[2].plot(result.rewards, label=f"{name}: sum {result.rewards.sum():.3f}")
-    axes[2].set(title="per-step OT reward (unscaled)", xlabel="agent step", ylabel="reward")
+    axes[2].set(title=f"per-step {reward} reward (unscaled)", xlabel="agent step", ylabel="reward")
     axes[2].legend(fontsize=8)
-    _save(figure, out_png)
+    save_figure(figure, out_png)
     return results
