@@ -2,6 +2,7 @@
 
     python benchmarks/cost.py                  # about 6 minutes on 2 cores
     python benchmarks/cost.py --training-only  # part 3 only, at 256 and 1024 units (bf16 beside fp32)
+    python benchmarks/cost.py --rewards-only   # part 4 only; writes docs/results/cost_rewards.json
 
 1. OT reward of one episode, T in {100, 150, 300, 500}, 1 and 5 demos of 100 states:
    `best_demo_rewards` against a loop of `ot.sinkhorn` calls on the same cost matrices
@@ -13,6 +14,9 @@
    the same network, n-step buffer, batch, update rate and wrapped env, each in its own
    process (one torch thread), alternating; env steps/s and peak resident memory; and `KOIDDPG`
    with bf16 autocast (`precision="bf16"`) against the same fp32 DDPG.
+4. Every reward family of `koi_sb3.ot.families` on one episode of T = 150 against 1 and 5 demos of
+   150 states (39 features, KOI's marginal where the family takes one), alternating with `ot`:
+   median time and the ratio to `ot`'s.
 
 Writes docs/results/cost.json and prints a table last.
 """
@@ -104,6 +108,31 @@ def bench_ot() -> list[dict[str, Any]]:
             rows.append({"T": steps, "demos": num_demos, "loop_ms": reference_time / 3 * 1e3,
                          "ours_ms": our_time / 3 * 1e3, "speedup": reference_time / our_time,
                          "max_reward_difference": difference})
+    return rows
+
+
+def bench_families(steps: int = 150) -> list[dict[str, Any]]:
+    """Each reward family's time for one episode against ``ot``'s, alternating, the rewarders built beforehand."""
+    from koi_sb3.keystates import koi_weights
+    from koi_sb3.ot.families import MARGINAL_REWARDS, REWARDS, make_rewarder
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for num_demos in (1, 5):
+        agent = rng.normal(size=(steps, 39))
+        experts = [agent + rng.normal(scale=0.3, size=(steps, 39)) for _ in range(num_demos)]
+        weights = [koi_weights(steps, (60, 149), (30, 100)) for _ in range(num_demos)]
+        rewarders = {name: make_rewarder(name, experts, weights if name in MARGINAL_REWARDS else None)
+                     for name in REWARDS}
+        for rewarder in rewarders.values():
+            rewarder(agent)  # compiles the numba recursions before any timing
+        times = dict.fromkeys(rewarders, 0.0)
+        for _ in range(3):
+            for name, rewarder in rewarders.items():
+                times[name] += time_call(partial(rewarder, agent), 10)
+        for name in rewarders:
+            rows.append({"reward": name, "T": steps, "demos": num_demos, "ms": times[name] / 3 * 1e3,
+                         "ratio": times[name] / times["ot"]})
     return rows
 
 
@@ -221,10 +250,21 @@ def print_training(training: dict[str, Any]) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rewards-only", action="store_true",
+                        help="only part 4, the reward families; writes docs/results/cost_rewards.json")
     parser.add_argument("--training-only", action="store_true",
                         help="only part 3, at 256- and 1024-unit layers; writes docs/results/cost_training.json")
     args = parser.parse_args()
     start = time.time()
+    if args.rewards_only:
+        families = bench_families()
+        out = REPO / "docs" / "results" / "cost_rewards.json"
+        out.write_text(json.dumps({"command": "python benchmarks/cost.py --rewards-only", "machine": machine(),
+                                   "date": time.strftime("%Y-%m-%d"), "wall_seconds": round(time.time() - start),
+                                   "families": families}, indent=1) + "\n")
+        print_families(families)
+        print(f"wrote {out}")
+        return
     if args.training_only:
         runs = [bench_training(steps=2000, repeats=2), bench_training(steps=600, repeats=2, width=1024)]
         flags = speed_flags()
@@ -240,12 +280,13 @@ def main() -> None:
     wrapper = bench_wrapper()
     wrapper_rendering = bench_wrapper(episodes=6, render=True)
     training = bench_training()
+    families = bench_families()
     payload = {
         "command": "python benchmarks/cost.py",
         "machine": machine(),
         "date": time.strftime("%Y-%m-%d"), "wall_seconds": round(time.time() - start),
         "ot": ot_rows, "wrapper": wrapper, "wrapper_rendering": wrapper_rendering, "training": training,
-        "peak_rss_of_this_process_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "families": families, "peak_rss_of_this_process_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     out = REPO / "docs" / "results" / "cost.json"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -261,7 +302,13 @@ def main() -> None:
               f"(OT {row['ot_ms_per_episode']:.2f} ms per episode, "
               f"{row['ot_share_of_bare_episode']:.1%} of a bare one)")
     print_training(training)
+    print_families(families)
     print(f"wrote {out}")
+
+
+def print_families(families: list[dict[str, Any]]) -> None:
+    for row in families:
+        print(f"{row['reward']:>12} T={row['T']} demos={row['demos']}: {row['ms']:.2f} ms, {row['ratio']:.2f}x ot")
 
 
 if __name__ == "__main__":

@@ -286,23 +286,32 @@ class ORCARewarder:
 
 
 @numba.njit(cache=True)
-def _pwil_coupling(agent: np.ndarray, expert: np.ndarray, expert_weights: np.ndarray) -> np.ndarray:  # pragma: no cover
+def _pwil_coupling(agent: np.ndarray, expert: np.ndarray,
+                   expert_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
+    """The greedy coupling ``(T, N)`` and each step's transport cost ``(T,)``: nearest demo states first (ties: the
+    lower index), as a stable sort of the distances would take them."""
     steps, width = agent.shape[0], expert.shape[0]
     remaining = expert_weights.copy()
     coupling = np.zeros((steps, width))
+    step_cost = np.zeros(steps)
+    distances = np.empty(width)
     for i in range(steps):
-        distances = np.sqrt(((expert - agent[i]) ** 2).sum(axis=1))
+        for j in range(width):
+            distances[j] = np.sqrt(((expert[j] - agent[i]) ** 2).sum())
         mass = 1.0 / steps
-        for j in np.argsort(distances, kind="mergesort"):
-            if mass <= 0.0:
+        while mass > 0.0:
+            nearest, best = -1, np.inf
+            for j in range(width):
+                if remaining[j] > 0.0 and distances[j] < best:
+                    nearest, best = j, distances[j]
+            if nearest < 0:  # rounding left the demo's mass a hair short of the agent's
                 break
-            if remaining[j] <= 0.0:
-                continue
-            moved = min(mass, remaining[j])
-            coupling[i, j] = moved
-            remaining[j] -= moved
+            moved = min(mass, remaining[nearest])
+            coupling[i, nearest] += moved
+            step_cost[i] += moved * best
+            remaining[nearest] -= moved
             mass -= moved
-    return coupling
+    return coupling, step_cost
 
 
 class PWILRewarder:
@@ -344,15 +353,19 @@ class PWILRewarder:
             raise ValueError(f"`agent` has {agent.shape[1]} features per step but the demos have {dim}: "
                              "they must be featurized the same way")
         steps = len(agent)
-        rewards, plans, distances = [], [], []
-        for expert, weights in zip(self._experts, self._weights, strict=True):
-            coupling = _pwil_coupling(agent, expert, weights)
-            distance = np.sqrt(((agent[:, None, :] - expert[None, :, :]) ** 2).sum(axis=2))
-            step_cost = (coupling * distance).sum(axis=1)
-            rewards.append(self.alpha * np.exp(-self.beta * steps / np.sqrt(dim) * step_cost))
-            plans.append(coupling)
-            distances.append(distance)
-        return _best(rewards, plans, distances)
+        couplings = [_pwil_coupling(agent, expert, weights) for expert, weights in
+                     zip(self._experts, self._weights, strict=True)]
+        rewards = [self.alpha * np.exp(-self.beta * steps / np.sqrt(dim) * cost) for _, cost in couplings]
+        summed = np.array([r.sum() for r in rewards])
+        best = int(np.argmax(summed))
+        expert = self._experts[best]
+        # The distances of the chosen demo only, for the result (the coupling moved mass along them).
+        distance = np.sqrt(np.maximum((agent ** 2).sum(1)[:, None] + (expert ** 2).sum(1)[None, :]
+                                      - 2 * agent @ expert.T, 0.0))
+        coupling = couplings[best][0]
+        result = OTResult(rewards=rewards[best], plan=coupling, cost=distance,
+                          total_cost=float(couplings[best][1].sum()), marginal_error=0.0)
+        return DemoMatch(rewards=rewards[best], demo_index=best, result=result, summed_rewards=summed)
 
 
 REWARDS: dict[str, Callable[..., Rewarder]] = {
