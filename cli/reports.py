@@ -135,9 +135,13 @@ def sweep(
     workers: Annotated[int | None, typer.Option(help="Local processes, one thread each (default: the spec's "
                                                 "workers).")] = None,
     gpus_per_run: Annotated[float, typer.Option(help="GPUs each Ray task asks for (fractions share one).")] = 0.0,
+    compare: Annotated[tuple[str, str] | None, typer.Option(
+        help="METHOD BASELINE: two settings' labels (as the table names them); prints the probability of "
+             "improvement of the first over the second per task, paired where their seeds start from one BC.")]
+    = None,
 ) -> None:
     """Run every combination of a spec's [grid] (each a `koi-sb3 train` run directory), then summarise."""
-    from koi_sb3.runs.sweep import BACKENDS, load_spec, run_status, run_sweep, summarise_sweep
+    from koi_sb3.runs.sweep import BACKENDS, load_spec, read_comparisons, run_status, run_sweep, summarise_sweep
 
     if backend not in BACKENDS:
         raise ValueError(f"unknown --backend {backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -168,8 +172,12 @@ def sweep(
 
         run_sweep(runs, backend=backend, workers=workers or spec.workers, address=address,  # type: ignore[arg-type]
                   gpus_per_run=gpus_per_run, on_finish=report)
-    records, failed = summarise_sweep(spec)
+    labels = {run.label for run in runs}
+    if compare is not None and not set(compare) <= labels:
+        raise ValueError(f"--compare {' '.join(compare)}: the spec's settings are {', '.join(sorted(labels))}")
+    records, failed = summarise_sweep(spec, compare=compare)
     print_summary(records)
+    print_statistics(records, read_comparisons(spec) if compare is not None else [])
     for run, error in failed:
         errors.print(f"[red]failed:[/red] {escape(str(run.run_dir))}: {escape(error)} (see error.txt there)")
     if records:
@@ -197,3 +205,27 @@ def print_summary(records: list[dict[str, Any]]) -> None:
                       format_steps(record["steps_to_50"]), format_steps(record["steps_to_80"]),
                       ", ".join(bc), ", ".join(drops))
     print_table(table)
+
+
+def print_statistics(records: list[dict[str, Any]], comparisons: list[dict[str, Any]]) -> None:
+    """IQM over seeds with 95% stratified bootstrap intervals, and the probability of improvement (rliable)."""
+    if not records:
+        return
+    table = Table("task", "setting", "final IQM [95% CI]", "all evals IQM", "actor final IQM", "actor all evals IQM")
+    for record in records:
+        cells = [_interval_cell(record["intervals"][name])
+                 for name in ("final", "all evaluations", "actor final", "actor all evaluations")]
+        table.add_row(record["task"], escape(record["method"]), *cells)
+    print_table(table)
+    if not comparisons:
+        return
+    table = Table("task", "score", "P(improvement) [95% CI]", "paired", "seeds", "decided")
+    for row in comparisons:
+        table.add_row(row["task"], escape(f"{row['method']} over {row['baseline']}: {row['score']}"),
+                      _interval_cell(row["probability_of_improvement"]), "yes" if row["paired"] else "no",
+                      "/".join(map(str, row["seeds"])), "yes" if row["decided"] else "no")
+    print_table(table)
+
+
+def _interval_cell(interval: dict[str, float] | None) -> str:
+    return "-" if interval is None else f"{interval['point']:.2f} [{interval['low']:.2f}, {interval['high']:.2f}]"

@@ -2,7 +2,9 @@
 
 Success is ``info["is_success"]`` at an episode's last step, where the env reports it; an env
 that never does (Pendulum) has an unknown success rate (None, an empty cell in evaluations.csv),
-and its runs are read by their return.
+and its runs are read by their return. A learner that deploys BC proposals is evaluated twice, on
+the same starts: as deployed (``success_rate``, ``mean_return``) and its actor alone
+(``actor_success_rate``, ``actor_mean_return``), which is what fine-tuning itself learned.
 
 Example:
     >>> import gymnasium as gym
@@ -29,10 +31,10 @@ from koi_sb3._files import atomic_path
 from koi_sb3.demos import Demonstration
 from koi_sb3.envs.pixels import PIXELS_KEY
 
-__all__ = ["EVALUATIONS_HEADER", "EvaluationResult", "InputMappedPolicy", "drop_evaluations_after",
+__all__ = ["EVALUATIONS_HEADER", "ActorAlone", "EvaluationResult", "InputMappedPolicy", "drop_evaluations_after",
            "evaluate_success", "last_evaluation", "record_evaluation", "record_rollout"]
 
-EVALUATIONS_HEADER = ("step", "success_rate", "mean_return", "episodes")
+EVALUATIONS_HEADER = ("step", "success_rate", "mean_return", "episodes", "actor_success_rate", "actor_mean_return")
 
 
 @dataclass(frozen=True)
@@ -78,6 +80,33 @@ class InputMappedPolicy:
         return self.model.predict(self.transform(observation), deterministic=deterministic)
 
 
+@dataclass(frozen=True)
+class ActorAlone:
+    """A KOIDDPG's actor without the BC proposals it deploys: SB3's ``policy.predict``, the actor's action.
+
+    Example:
+        >>> class Policy:
+        ...     def predict(self, observation, deterministic=True):
+        ...         return "actor", None
+        >>> class Model:
+        ...     policy = Policy()
+        ...     def predict(self, observation, deterministic=True):
+        ...         return "chosen", None
+        >>> ActorAlone(Model()).predict(None)[0]
+        'actor'
+    """
+
+    model: Any
+
+    def predict(self, observation: Any, deterministic: bool = True) -> tuple[Any, Any]:
+        return self.model.policy.predict(observation, deterministic=deterministic)
+
+
+def deploys_proposals(model: Any) -> bool:
+    """Whether ``model`` acts with BC proposals beside its actor (then its actor alone is evaluated too)."""
+    return bool(getattr(getattr(model, "proposals", None), "enabled", False))
+
+
 def record_rollout(model: Any, env: Any) -> tuple[Demonstration, float, bool | None]:
     """One deterministic episode of ``model`` in a gymnasium ``env``: (episode, return, success or None where the
     last step's info has no ``is_success``)."""
@@ -119,26 +148,41 @@ def evaluate_success(model: Any, env: Any, episodes: int) -> EvaluationResult:
 
 def record_evaluation(model: Any, make_env: Callable[[], Any], episodes: int, step: int, csv_path: Path,
                       on_result: Any = None) -> EvaluationResult:
-    """Evaluate in a fresh env from ``make_env`` (so every evaluation sees the same starts); append to the CSV."""
-    env = make_env()
-    try:
-        result = evaluate_success(model, env, episodes)
-    finally:
-        env.close()
+    """Evaluate in a fresh env from ``make_env`` (so every evaluation sees the same starts); append to the CSV.
+
+    A model that deploys BC proposals is evaluated again, its actor alone, in another fresh env (the same starts);
+    otherwise the actor is what is deployed and its columns repeat the deployed result.
+    """
+    result = _evaluate_in(model, make_env, episodes)
+    actor = _evaluate_in(ActorAlone(model), make_env, episodes) if deploys_proposals(model) else result
     new_file = not csv_path.exists()
+    header = list(EVALUATIONS_HEADER) if new_file else next(csv.reader(csv_path.open()))
+    values = {"step": step, "success_rate": "" if result.success_rate is None else result.success_rate,
+              "mean_return": result.mean_return, "episodes": episodes,
+              "actor_success_rate": "" if actor.success_rate is None else actor.success_rate,
+              "actor_mean_return": actor.mean_return}
     with open(csv_path, "a", newline="") as file:
         writer = csv.writer(file)
         if new_file:
-            writer.writerow(EVALUATIONS_HEADER)
-        writer.writerow([step, "" if result.success_rate is None else result.success_rate, result.mean_return,
-                         episodes])
+            writer.writerow(header)
+        writer.writerow([values[column] for column in header])  # a file from before the actor columns keeps its own
     if hasattr(model, "_logger"):
         if result.success_rate is not None:
             model.logger.record("eval/success_rate", result.success_rate)
+        if actor.success_rate is not None:
+            model.logger.record("eval/actor_success_rate", actor.success_rate)
         model.logger.record("eval/mean_return", result.mean_return)
     if on_result is not None:
         on_result(step, result)
     return result
+
+
+def _evaluate_in(model: Any, make_env: Callable[[], Any], episodes: int) -> EvaluationResult:
+    env = make_env()
+    try:
+        return evaluate_success(model, env, episodes)
+    finally:
+        env.close()
 
 
 def drop_evaluations_after(path: Path, step: int) -> None:

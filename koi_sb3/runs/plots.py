@@ -146,6 +146,18 @@ def setting_labels(run_dirs: Sequence[Path], configs: Sequence[dict[str, Any]]) 
     return labels
 
 
+def _actor_alone(run_dir: Path, config: dict[str, Any], metric: str) -> np.ndarray | None:
+    """A run's actor-alone evaluations of ``metric`` in step order, where it deploys BC proposals and recorded them."""
+    if config.get("resolved_learner", {}).get("proposals", "off") == "off":
+        return None
+    column = f"actor_{metric}"
+    with (run_dir / "evaluations.csv").open() as file:
+        rows = sorted(csv.DictReader(file), key=lambda row: float(row["step"]))
+    if not rows or not all(row.get(column) for row in rows):
+        return None
+    return np.array([float(row[column]) for row in rows])
+
+
 def learning_curve_data(run_dirs: Sequence[str | os.PathLike[str]],
                         label_of: Callable[[Path, dict[str, Any]], str] | None = None) -> list[dict[str, Any]]:
     """Success rate (or, for envs that report no success, the mean return) against env steps, mean and std over
@@ -156,7 +168,8 @@ def learning_curve_data(run_dirs: Sequence[str | os.PathLike[str]],
     and two runs of one setting with the same seed are refused.
 
     Each run's evaluations are interpolated linearly onto the union of all runs' steps
-    of the group (held constant past a run's last evaluation).
+    of the group (held constant past a run's last evaluation). A run that deploys BC proposals also gives a
+    group "LABEL, actor alone": its actor's evaluations without them.
 
     Returns:
         Rows ``{"task", "method", "metric", "step", "mean", "std", "seeds"}`` (``metric``: ``success_rate`` or
@@ -168,9 +181,12 @@ def learning_curve_data(run_dirs: Sequence[str | os.PathLike[str]],
     labels = (setting_labels(paths, configs) if label_of is None
               else [label_of(path, config) for path, config in zip(paths, configs, strict=True)])
     groups: dict[tuple[str, str, str], list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
-    for (config, steps, values, metric), label in zip(evaluations, labels, strict=True):
+    for path, (config, steps, values, metric), label in zip(paths, evaluations, labels, strict=True):
         if len(steps):
             groups[(config["task"], label, metric)].append((steps, values))
+        actor = _actor_alone(path, config, metric)
+        if actor is not None and len(steps):
+            groups[(config["task"], f"{label}, actor alone", metric)].append((steps, actor))
     rows = []
     for (task, method, metric), runs in sorted(groups.items()):
         grid = np.unique(np.concatenate([steps for steps, _ in runs]))

@@ -48,6 +48,8 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
     each ran on (:func:`koi_sb3.runs.run_dir.describe_cpu`; None for runs that did not record it), and
     ``bc_return_per_seed`` the step-0 evaluation's mean return (None without one): two runs whose BC
     evaluations return the same to every digit started from one BC policy, whatever CPU they ran on.
+    ``final_per_seed`` is each seed's last evaluation; ``actor_mean_success_per_seed`` and
+    ``actor_final_per_seed`` the same of the actor alone (None where evaluations.csv has no actor columns).
 
     Runs with no evaluation yet are left out. A run shorter than a report step repeats its last evaluation there
     (``last_step`` says how far each got).
@@ -56,7 +58,7 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
 
     results = []
     for (task, label), run_dirs in sorted(groups.items()):
-        runs, seed_ids, cpus, bc_returns = [], [], [], []
+        runs, seed_ids, cpus, bc_returns, actors = [], [], [], [], []
         for run_dir in run_dirs:
             if not (Path(run_dir) / "evaluations.csv").is_file():
                 continue
@@ -66,6 +68,7 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
                 seed_ids.append(config.get("seed"))
                 cpus.append(describe_cpu(config.get("cpu")))
                 bc_returns.append(_step_zero_return(Path(run_dir)))
+                actors.append(_actor_success(Path(run_dir)))
         if not runs:
             continue
         at = {}
@@ -87,8 +90,20 @@ def summarise_runs(groups: Mapping[tuple[str, str], Sequence[str | Path]], repor
             "steps_to_80": [steps_to(s, v, 0.8) for s, v in runs],
             "last_step": [int(s[-1]) for s, _ in runs], "bc_success": bc_level,
             "worst_drop_below_bc": worst_drop, "final_minus_bc": final_minus_bc,
+            "final_per_seed": [float(v[-1]) for _, v in runs],
+            "actor_mean_success_per_seed": [None if a is None else float(np.mean(a)) for a in actors],
+            "actor_final_per_seed": [None if a is None else float(a[-1]) for a in actors],
         })
     return results
+
+
+def _actor_success(run_dir: Path) -> np.ndarray | None:
+    """The actor-alone success of each evaluation, in step order; None for a file without it (or no success)."""
+    with (run_dir / "evaluations.csv").open() as rows:
+        table = sorted(csv.DictReader(rows), key=lambda row: float(row["step"]))
+    if not table or not all(row.get("actor_success_rate") for row in table):
+        return None
+    return np.array([float(row["actor_success_rate"]) for row in table])
 
 
 def _step_zero_return(run_dir: Path) -> float | None:

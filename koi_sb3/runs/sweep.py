@@ -337,10 +337,22 @@ def _run_on_ray(todo: list[tuple[dict[str, Any], str]], address: str | None, gpu
             finished(_failed_outside(run_dir, error))
 
 
-def summarise_sweep(spec: SweepSpec, write: bool = True) -> tuple[list[dict[str, Any]], list[tuple[SweepRun, str]]]:
-    """The summary table's records (:func:`koi_sb3.runs.summary.summarise_runs`) over the spec's runs, and the
-    failed runs with their error's last line. With ``write``, ROOT/summary.json and ROOT/learning_curves.png.
+def read_comparisons(spec: SweepSpec) -> list[dict[str, Any]]:
+    """The ``comparisons`` the last summary wrote to ROOT/summary.json (none before one)."""
+    path = spec.root / "summary.json"
+    return json.loads(path.read_text()).get("comparisons", []) if path.is_file() else []
+
+
+def summarise_sweep(spec: SweepSpec, write: bool = True, compare: tuple[str, str] | None = None
+                    ) -> tuple[list[dict[str, Any]], list[tuple[SweepRun, str]]]:
+    """The summary table's records (:func:`koi_sb3.runs.summary.summarise_runs`) over the spec's runs, each with the
+    IQMs of its scores (``intervals``: :func:`koi_sb3.runs.statistics.record_intervals`), and the failed runs with
+    their error's last line. With ``write``, ROOT/summary.json and ROOT/learning_curves.png. ``compare``
+    ``(method, baseline)``: the probability of improvement per task on final success and on the mean over the
+    evaluations, deployed and actor alone (:func:`koi_sb3.runs.statistics.compare_records`), in summary.json's
+    ``comparisons`` (:func:`read_comparisons`).
     """
+    from koi_sb3.runs.statistics import SCORES, compare_records, record_intervals
     from koi_sb3.runs.summary import report_steps_for, summarise_runs
 
     runs = spec.runs()
@@ -348,6 +360,10 @@ def summarise_sweep(spec: SweepSpec, write: bool = True) -> tuple[list[dict[str,
     for run in runs:
         groups.setdefault((run.config.task, run.label), []).append(run.run_dir)
     records = summarise_runs(groups, report_steps_for(max(run.config.steps for run in runs)))
+    for record in records:
+        record["intervals"] = record_intervals(record, reps=2000)
+    comparisons = [] if compare is None else [
+        row for score in SCORES.values() for row in compare_records(records, *compare, score=score)]
     failed = []
     for run in runs:
         if run_status(run.run_dir) == "failed":
@@ -361,8 +377,8 @@ def summarise_sweep(spec: SweepSpec, write: bool = True) -> tuple[list[dict[str,
         evaluated = [run.run_dir for run in runs if (run.run_dir / "evaluations.csv").is_file()]
         plot_learning_curves(evaluated, spec.root / "learning_curves.png", spec.root / "learning_curves.csv",
                              label_of=lambda run_dir, _: labels[run_dir])
-        payload = {"records": records, "failed": [{"run_dir": str(run.run_dir), "error": error}
-                                                  for run, error in failed]}
+        payload = {"records": records, "comparisons": comparisons,
+                   "failed": [{"run_dir": str(run.run_dir), "error": error} for run, error in failed]}
         atomic_write_text(spec.root / "summary.json", json.dumps(payload, indent=1) + "\n")
     return records, failed
 
