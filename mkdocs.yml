@@ -11,8 +11,11 @@ nav:
   - Training and diagnostics: training.md
   - Command line: cli.md
   - VLM key states: vlm.md
+  - Suites and any env: suites.md
+  - Pixels: pixels.md
+  - Sweeps on Ray: sweeps.md
+  - Results: results.md
   - Design decisions: design.md
-  - Results: benchmarks.md
   - API reference: api.md
   - Changelog: changelog.md
 markdown_extensions:

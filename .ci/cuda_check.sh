@@ -20,6 +20,6 @@ out="$(mktemp -d)/run"
   --eval-episodes 1 --set device=cuda --set precision=auto --set learning_starts=500 --out "$out"
 grep -E '"resolved_(device|precision)"' "$out/config.json"
 CUDA_VISIBLE_DEVICES="" .venv/bin/koi-sb3 evaluate "$out/final_model.zip" --episodes 2
-# Pixels (issue 12): the pixel tests, then the pixel cost benchmark with its training part on the GPU.
+# Pixels: the pixel tests, then the pixel cost benchmark with its training part on the GPU.
 "$PY" -m pytest -q -p no:warnings tests/test_pixels.py
 "$PY" benchmarks/pixels.py --device cuda --train-steps 3000 --learning-starts 1000 --out "$(dirname "$out")/pixels.json"

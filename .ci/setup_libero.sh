@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# LIBERO (issue 17) into .venv, from PyPI alone and non-interactive; .ci/setup.sh runs it.
+# LIBERO into .venv, from PyPI alone and non-interactive; .ci/setup.sh runs it.
 # - libero 0.1.1 (env code, BDDL files, init states), robosuite 1.4.0 and bddl 1.0.1 without their
 #   dependency pins (they would pull a CUDA torch, mujoco 2 and numpy 1): checked to run with
 #   this project's mujoco 3, numpy 2 and CPU torch;

@@ -10,7 +10,8 @@
 2. Env throughput: bare Meta-World drawer-open steps/s against the same env under
    `KOIRewardWrapper` (end-of-episode OT included), alternating episodes.
    The same with an 84x84 render per step (what a pixel pipeline pays).
-3. Training throughput: `KOIDDPG` (Q-filtered BC regulariser on, and off) against SB3's `DDPG` with
+3. Training throughput: `KOIDDPG` with the `paper` learner (the public code's: Q-filtered BC term, on and
+   off) against SB3's `DDPG` with
    the same network, n-step buffer, batch, update rate and wrapped env, each in its own
    process (one torch thread), alternating; env steps/s and peak resident memory; and `KOIDDPG`
    with bf16 autocast (`precision="bf16"`) against the same fp32 DDPG.
@@ -207,11 +208,11 @@ if algorithm == "ddpg":
     model = DDPG("MlpPolicy", env, n_steps=3, action_noise=NormalActionNoise(np.zeros(4), 0.1 * np.ones(4)),
                  **common)
 elif algorithm in ("koiddpg", "koiddpg_bf16"):
-    model = KOIDDPG("MlpPolicy", env, demos=[demo], n_steps=3, bc_weight_mode="qfilter",
+    model = KOIDDPG("MlpPolicy", env, demos=[demo], learner="paper", n_steps=3, bc_weight_mode="qfilter",
                     precision="bf16" if algorithm == "koiddpg_bf16" else "fp32", **common)
     model.pretrain_bc(steps=10)
 else:  # the episode-aware buffer alone: regulariser off, DDPG's a = pi(s) in the actor loss
-    model = KOIDDPG("MlpPolicy", env, demos=[demo], n_steps=3, bc_weight_mode="off", actor_noise_std=0.0, **common)
+    model = KOIDDPG("MlpPolicy", env, demos=[demo], learner="paper", n_steps=3, bc_weight_mode="off", **common)
 model.learn(500)  # warm-up: fill the buffer past learning_starts
 start = time.perf_counter()
 model.learn(steps, reset_num_timesteps=False)

@@ -1,15 +1,13 @@
-"""Issue 11's criteria on the six paper tasks, judged from results files of benchmarks/sample_efficiency.py.
+"""Four criteria of fine-tuning on the six paper tasks, judged from results files of benchmarks/sample_efficiency.py.
 
-    python benchmarks/criteria.py --koi "koi[ibrl-relative]" --rot "rot[ibrl-relative]" \
-        paper_protocol_ibrl_drawer_open koi_rot_button_press koi_rot_door_open \
-        koi_rot_door_unlock_drawer_close paper_protocol_bin_picking s10_rot_bin_picking
+    python benchmarks/criteria.py paper_tasks_koi_rot --koi koi --rot rot
 
 Each NAME is docs/results/NAME.json (or a path to a .json file). KOI's runs are the records labelled
 --koi, ROT's those labelled --rot; BC is each KOI run's step-0 evaluation. With --pool, records of
 one task and label from several files are pooled as disjoint seeds (give each seed in one file only).
 Prints a markdown table (criteria_table below) and a one-line count. The ahead-of-ROT cell
 says whether each seed's pair started from one BC policy ("one BC": the step-0 evaluations returned the
-same to every digit; results files from session 25 on keep that return) or, for older files, whether
+same to every digit, where the results files keep that return) or, for files without it, whether
 both ran on one CPU (config.json's ``cpu``): on another instruction set a seed can start from another BC.
 """
 

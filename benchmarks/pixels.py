@@ -1,4 +1,4 @@
-"""What pixel observations cost (issue 12), measured side by side in one run.
+"""What pixel observations cost, measured side by side in one run.
 
     python benchmarks/pixels.py                 # about 5 minutes on 2 idle cores
     python benchmarks/pixels.py --device cuda   # the training part on a GPU (the same code)

@@ -2,7 +2,7 @@
 
     python benchmarks/profile_update.py                 # the learner `koi-sb3 train` builds, 256-unit layers
     python benchmarks/profile_update.py --width 1024    # the paper's layers
-    python benchmarks/profile_update.py --learner class-defaults   # KOIDDPG's own defaults (issue 16's runs)
+    python benchmarks/profile_update.py --learner class-defaults   # KOIDDPG's defaults on the 39 values
 
 On Meta-World drawer-open state observations (batch 256, two Q heads, the Q-filtered BC term) it
 times, per update: the whole update, and inside it the matrix products, the optimiser steps and
@@ -11,11 +11,12 @@ step: the simulator, the policy's inference and the episode-end OT reward (sprea
 episode's steps). ``--learner train`` (the default) profiles the model `koi-sb3 train` builds
 from `TrainConfig`'s defaults (relative policy inputs, BC proposals, a LayerNorm critic, half of
 each batch from the demo); ``class-defaults`` profiles `KOIDDPG`'s constructor defaults on the
-39-value observations, as issue 16 measured. The plain-torch reference is plain MLPs of the same
+39-value observations. The plain-torch reference is plain MLPs of the same
 widths on the same inputs with a DDPG update and nothing else: the floor the library's update is
 measured against. fp32 and bf16 alternate in one process, so their ratio is measured under the
 same load. Writes docs/results/profile_update_WIDTH.json (``class-defaults``) or
-profile_update_train_WIDTH.json (or NAME.json with ``--name``) and prints a table.
+profile_update_train_WIDTH.json (or NAME.json with ``--name``) and prints a table
+(``python benchmarks/report.py NAME`` prints it again).
 """
 
 from __future__ import annotations

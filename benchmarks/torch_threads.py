@@ -10,12 +10,9 @@ interleaved so that drift in the machine's speed falls on all of them alike.
 Settings: two threads (a thread per core) with OpenMP's default wait policy
 (`OMP_WAIT_POLICY` empty, which the CLI reads as unset: threads spin a while between parallel
 regions), the same with OMP_WAIT_POLICY=PASSIVE (threads sleep; what the CLI sets when the
-variable is unset) and `torch_threads=1`. docs/results/torch_threads.json was written at
-commit d5691e0, before the CLI set PASSIVE, where the first setting was labelled "default"
-and the second "default, OMP_WAIT_POLICY=PASSIVE"; docs/results/torch_threads_parts.json
-(session 20, before state runs defaulted to one thread) labels the second "OMP_WAIT_POLICY=PASSIVE
-(CLI default)". With ``torch_threads=0`` the CLI now gives state runs one thread and pixel runs
-torch's default, so the first two settings pass their thread count explicitly. Results:
+variable is unset) and `torch_threads=1`. With ``torch_threads=0`` the CLI gives state runs
+one thread and pixel runs torch's default, so the first two settings pass their thread count
+explicitly. Results:
 docs/results/NAME.json; a table printed last (median seconds, and each one's ratio to the
 one-thread setting in the same condition).
 

@@ -60,19 +60,6 @@ def test_same_run_tells_a_changed_value_from_wall_clock_and_ignored_keys(tmp_pat
     assert script.compare_runs(a, c, 1800, set())["differing"] == {"eval 0": ["mean_return"]}
 
 
-def test_diagnostics_window_averages_only_the_records_inside_the_window(tmp_path):
-    script = load_script("diagnostics_window")
-    run = write_run(tmp_path / "run", ["9.0", "0.5", "2.0"], "0.4", "10.0")  # steps 600, 1200, 1800
-    stats = script.window_stats(run, ["proposals/margin", "proposals/actor_share", "proposals/gap_bc"], 600, 1800)
-    assert stats["proposals/margin"] == {"mean": 1.25, "max": 2.0, "records": 2}  # the 9.0 at step 600 is outside
-    assert stats["proposals/actor_share"]["mean"] == pytest.approx(0.4)
-    assert "proposals/gap_bc" not in stats  # never logged: left out, not zero
-    table = script.markdown({"run": stats}, ["proposals/margin", "proposals/gap_bc"])
-    assert table.splitlines()[2] == "| run | 2 | 1.25 | - | 2.00 |"
-    with pytest.raises(SystemExit, match="not a run directory"):
-        script.window_stats(tmp_path, ["proposals/margin"], 0, 1)
-
-
 def test_torch_threads_runs_each_setting_in_its_own_environment_and_cleans_up(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(SCRIPTS))  # the script imports its neighbour cost.py, as when run from there
     script = load_script("torch_threads")

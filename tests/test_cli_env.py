@@ -1,4 +1,4 @@
-"""The whole pipeline from the CLI on envs that are not Meta-World (issue 13), with tiny budgets.
+"""The whole pipeline from the CLI on envs that are not Meta-World, with tiny budgets.
 
 Pendulum-v1 with demos from a scripted controller, MountainCarContinuous-v0 with demos
 from a saved SB3 model, an env class of this test folder passed as module:Class, and a

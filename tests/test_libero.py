@@ -1,4 +1,4 @@
-"""The LIBERO suite (issue 17): real LIBERO-Goal envs, installed by .ci/setup_libero.sh from PyPI."""
+"""The LIBERO suite: real LIBERO-Goal envs, installed by .ci/setup_libero.sh from PyPI."""
 
 from __future__ import annotations
 

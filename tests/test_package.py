@@ -76,3 +76,24 @@ def test_the_code_stays_within_its_size_targets():
     result = subprocess.run([sys.executable, str(script), "--check"], capture_output=True, text=True, timeout=300,
                             check=False)
     assert result.returncode == 0, result.stdout
+
+
+def test_the_product_names_no_sitting_that_changed_it():
+    """README, docs, code, notebooks, results files and tests say what the code does, not which sitting changed it:
+    "session" followed by a number appears only in CHANGELOG.md."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    listed = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=root,
+                            capture_output=True, text=True, check=False)
+    paths = [root / p for p in listed.stdout.split()] if listed.returncode == 0 else [
+        p for p in root.rglob("*") if p.is_file() and not {".git", ".venv", "runs", "site"} & set(p.parts)]
+    pattern = re.compile(r"session[\s_-]*\d", re.IGNORECASE)
+    found = []
+    for path in paths:
+        if path.name == "CHANGELOG.md" or not path.is_file() or path.suffix in {".png", ".zip", ".npz", ".pkl"}:
+            continue
+        text = path.read_text(errors="ignore")
+        found += [f"{path.relative_to(root)}: {match.group(0)!r}" for match in pattern.finditer(text)]
+    assert found == []

@@ -1,4 +1,4 @@
-"""Pixel observations (issue 12): env, frame-once buffer, DrQ encoder, random shifts, learned OT rewards."""
+"""Pixel observations: env, frame-once buffer, DrQ encoder, random shifts, learned OT rewards."""
 
 from __future__ import annotations
 
@@ -247,7 +247,7 @@ def test_learned_reward_uses_a_frozen_copy_refreshed_on_schedule():
     # The demo's cart a metre off centre: no frame of the learner's episodes equals one of the demo's (it
     # starts within 0.05 of the centre, and full force for all 20 steps moves the cart about 0.73), so every
     # step's cost is > 0. From the centre, the expert's and the learner's 16-pixel frames could all be one
-    # picture, whose rewards are all 0 (seen in session 23, on an AMD EPYC Zen 3 with AVX2 only).
+    # picture, whose rewards are all 0 (seen on an AMD EPYC with AVX2 only).
     demo = pixel_cartpole_demo(offset=1.0)
     reward = LearnedOTReward([demo.observations], env.observation_space, refresh_every=30)
     model = KOIDDPG("CnnPolicy", env, demos=[demo], learned_reward=reward, learning_starts=25, batch_size=8,

@@ -78,8 +78,8 @@ def resolve_torch_threads(requested: int, pixels: bool) -> int | None:
     """The CPU threads torch should use, or None to leave torch's own setting alone.
 
     ``requested``: a count (>= 1) as given; 0 (auto): one for state observations, whose small
-    networks lose more to a second thread's waits than they gain (13-16x slower beside a busy
-    core, docs/benchmarks.md), and None (torch's default, a thread per core) for pixels.
+    networks lose more to a second thread's waits than they gain (4.6x slower beside a busy
+    core: docs/results.md, "Torch threads"), and None (torch's default, a thread per core) for pixels.
 
     Example:
         >>> resolve_torch_threads(0, pixels=False), resolve_torch_threads(0, pixels=True)
