@@ -151,7 +151,35 @@ def libero_experts_table(data: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def reward_families_table(data: dict[str, Any]) -> str:
+    """benchmarks/reward_families.py: how well each reward separates successful from failed BC episodes."""
+    summary = data["summary"]
+    tasks = [r["task"].removesuffix("-v3") for r in data["records"]]
+    lines = ["| reward | mean AUC [95% CI] | mean Spearman with env return [95% CI] | "
+             + " | ".join(f"AUC {t}" for t in tasks) + " |", "|" + "---|" * (3 + len(tasks))]
+    for name, entry in sorted(summary.items(), key=lambda item: -item[1].get("auc", 0)):
+        auc_cell = f"{entry['auc']:.2f} [{entry['auc_interval'][0]:.2f}, {entry['auc_interval'][1]:.2f}]" \
+            if "auc" in entry else "-"
+        per_task = [f"{r['rewards'][name]['auc']:.2f}" if "auc" in r["rewards"][name] else "-" for r in data["records"]]
+        lines.append(f"| {name} | {auc_cell} | {entry['spearman']:.2f} [{entry['spearman_interval'][0]:.2f}, "
+                     f"{entry['spearman_interval'][1]:.2f}] | " + " | ".join(per_task) + " |")
+    outcomes = ", ".join(f"{r['task'].removesuffix('-v3')} {r['successes']}/{r['episodes']}" for r in data["records"])
+    return "\n".join(lines) + f"\n\nSuccessful episodes: {outcomes}."
+
+
+def bc_screen_table(data: dict[str, Any]) -> str:
+    """benchmarks/bc_screen.py: BC's success from one demo on every task, lowest first."""
+    rows = sorted(data["tasks"], key=lambda r: (r["success"], r["task"]))
+    lines = ["| task | BC success (50 episodes) | mean return | demo steps |", "|---|---|---|---|"]
+    for row in rows:
+        lines.append(f"| {row['task']} | {row['success']:.2f} | {row['mean_return']:.0f} | {row['demo_steps']} |")
+    low = [r["task"] for r in rows if r["success"] <= 0.2]
+    return "\n".join(lines) + f"\n\n{len(low)} of {len(rows)} tasks at 0.20 or less."
+
+
 TABLES: dict[str, Callable[[dict[str, Any]], str]] = {
+    "reward_families.py": reward_families_table,
+    "bc_screen.py": bc_screen_table,
     "sample_efficiency.py": learning_table,
     "cost.py": cost_tables,
     "learner_equality.py": learner_equality_table,

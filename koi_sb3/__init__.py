@@ -29,7 +29,7 @@ if "OMP_WAIT_POLICY" not in os.environ:
 elif not os.environ["OMP_WAIT_POLICY"]:
     del os.environ["OMP_WAIT_POLICY"]  # libgomp would warn about an empty value
 
-__version__ = "0.1.0"
+__version__ = "1.0.0"
 
 # Public name -> the module that defines it.
 _EXPORTS = {

@@ -128,34 +128,41 @@ def test_criteria_refuses_to_pool_one_seed_twice_with_a_message(tmp_path):
     assert "door-open-v3 koi[x] both hold seed(s) 0: pool each seed from one results file only" in done.stderr
 
 
-def test_reward_separation_auc_ranks_pairs_and_counts_ties_half(monkeypatch):
+def test_reward_families_auc_and_rank_correlation(monkeypatch):
     import numpy as np
 
     monkeypatch.syspath_prepend(str(SCRIPTS))  # it imports benchmarks/cost.py, as when run as a script
-    auc = load_script("reward_separation").auc
-    assert auc(np.array([3.0, 4.0]), np.array([1.0, 2.0])) == 1.0  # every success above every failure
-    assert auc(np.array([1.0]), np.array([2.0, 3.0])) == 0.0
-    assert auc(np.array([2.0, 5.0]), np.array([2.0, 1.0])) == pytest.approx((0.5 + 1 + 1 + 1) / 4)
-    assert auc(np.array([]), np.array([1.0])) is None and auc(np.array([1.0]), np.array([])) is None
+    script = load_script("reward_families")
+    assert script.auc(np.array([3.0, 4.0]), np.array([1.0, 2.0])) == 1.0  # every success above every failure
+    assert script.auc(np.array([1.0]), np.array([2.0, 3.0])) == 0.0
+    assert script.auc(np.array([2.0, 5.0]), np.array([2.0, 1.0])) == pytest.approx((0.5 + 1 + 1 + 1) / 4)
+    assert script.spearman(np.array([1.0, 2.0, 3.0]), np.array([10.0, 30.0, 20.0])) == pytest.approx(0.5)
+    assert script.spearman(np.array([1.0, 1.0]), np.array([1.0, 2.0])) == 0.0
 
 
 @pytest.mark.slow
-def test_reward_separation_scores_a_finished_run_with_its_own_and_rebuilt_key_states(demo_file, tmp_path,
-                                                                                    monkeypatch):
+def test_reward_families_scores_noisy_bc_episodes_of_a_screen_run(demo_file, tmp_path, monkeypatch):
+    """A BC-only run as the screen makes it; every scorer scores every episode, and the table prints."""
     from clitools import invoke  # the CLI trains the run the script reads
 
-    run = tmp_path / "run"
-    result = invoke("train", "--steps", "200", "--out", run, "--demos", demo_file, "--set", "max_episode_steps=60",
-                    "--set", "learning_starts=100", "--set", "batch_size=32", "--bc-steps", "20",
-                    "--eval-every", "200", "--eval-episodes", "1")
+    run = tmp_path / "screen" / "drawer-open-v3" / "bc" / "seed0"
+    result = invoke("train", "--method", "bc", "--steps", "0", "--out", run, "--demos", demo_file,
+                    "--set", "max_episode_steps=40", "--bc-steps", "50", "--eval-episodes", "1")
     assert result.exit_code == 0, result.output
     monkeypatch.syspath_prepend(str(SCRIPTS))
-    record = load_script("reward_separation").separation(run, 3, 0.2, "bc", ("public-code", "paper"))
-    assert record["episodes"] == 3 and 0.0 <= record["success_rate"] <= 1.0
-    scores = [name for name, value in record.items() if isinstance(value, dict)]
-    assert scores == ["env return", "run's reward", "rot (uniform)", "marginal=public-code", "marginal=paper"]
-    # the run's saved key states are the public code's marginal, so rebuilding them scores the same
-    for side in ("mean_success", "mean_failure"):
-        assert record["marginal=public-code"][side] == pytest.approx(record["run's reward"][side])
-    returns = [record[name][side] for name in scores[1:] for side in ("mean_success", "mean_failure")]
-    assert all(value is None or value <= 0 for value in returns)  # OT rewards are costs: never above zero
+    script = load_script("reward_families")
+    assert script.find_run(tmp_path / "screen", "drawer-open-v3") == run
+    import numpy as np
+
+    config, played = script.rollouts(run, 6)
+    assert len(played) == 6 and all(states.shape == (40, 39) for states, _, _ in played)
+    returns = script.scores(run, config, played)
+    assert set(returns) == set(script.SCORERS)
+    for name in ("koi", "rot", "temporal-ot", "temporal-ot+koi", "dtw"):
+        assert (returns[name] <= 0).all(), name  # costs
+    assert (returns["orca"] >= 0).all() and (returns["pwil"] > 0).all()
+    assert not np.allclose(returns["koi"], returns["rot"])  # the key-state marginal is not the uniform one
+    record = script.task_record(run, 6, np.random.default_rng(0))
+    assert record["episodes"] == 6 and set(record["rewards"]) == set(script.SCORERS)
+    summary = script.summarise([record])
+    assert set(summary) == set(script.SCORERS) and all("spearman_interval" in e for e in summary.values())
