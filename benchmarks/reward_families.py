@@ -77,7 +77,8 @@ def rollouts(run_dir: Path, episodes: int, seed: int = 0) -> tuple[Any, list[tup
     for episode in range(episodes):
         noise = NOISES[episode % len(NOISES)]
         observation, _ = env.reset()
-        states, done, total, info = [], False, 0.0, {}
+        states, done, total = [], False, 0.0
+        info: dict[str, Any] = {}
         while not done:
             with th.no_grad():
                 action = model.actor(th.as_tensor(inputs(observation)[None], dtype=th.float32)).numpy()[0]
