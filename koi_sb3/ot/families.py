@@ -172,6 +172,32 @@ class TemporalOTRewarder:
         return _best(rewards, plans, contexts, errors)
 
 
+class _CosineMatching:
+    """A matching of the cosine cost of the episode against each demo (no marginal); the best demo wins."""
+
+    def __init__(self, experts: Sequence[np.ndarray],
+                 expert_weights: Sequence[np.ndarray | None] | None = None) -> None:
+        if len(experts) == 0:
+            raise ValueError("`experts` must hold at least one demonstration")
+        self._expert_units = _expert_units(experts)
+        _demo_weights(expert_weights, [len(e) for e in self._expert_units])  # checked, unused
+
+    def match(self, cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(T, N)`` cost -> rewards ``(T,)`` and the matching ``(T, N)``."""
+        raise NotImplementedError
+
+    def __call__(self, agent: np.ndarray) -> DemoMatch:
+        costs = _costs_against(_unit_rows(_check_features("agent", agent)), self._expert_units)
+        rewards, plans, matched = [], [], []
+        for k, expert in enumerate(self._expert_units):
+            cost = np.ascontiguousarray(costs[k, :, :len(expert)])
+            reward, plan = self.match(cost)
+            rewards.append(reward)
+            plans.append(plan)
+            matched.append(cost)
+        return _best(rewards, plans, matched)
+
+
 @numba.njit(cache=True)
 def _dtw_path(cost: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
     steps, width = cost.shape
@@ -194,7 +220,7 @@ def _dtw_path(cost: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
     return path
 
 
-class DTWRewarder:
+class DTWRewarder(_CosineMatching):
     """Dynamic time warping: the cheapest monotone path through the cost matrix as the matching.
 
     ``D[i, j] = C[i, j] + min(D[i-1, j-1], D[i-1, j], D[i, j-1])``; the path walks back from the
@@ -209,24 +235,10 @@ class DTWRewarder:
         [[1, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]
     """
 
-    def __init__(self, experts: Sequence[np.ndarray],
-                 expert_weights: Sequence[np.ndarray | None] | None = None) -> None:
-        if len(experts) == 0:
-            raise ValueError("`experts` must hold at least one demonstration")
-        self._expert_units = _expert_units(experts)
-        _demo_weights(expert_weights, [len(e) for e in self._expert_units])
-
-    def __call__(self, agent: np.ndarray) -> DemoMatch:
-        costs = _costs_against(_unit_rows(_check_features("agent", agent)), self._expert_units)
-        rewards, plans, matched = [], [], []
-        for k, expert in enumerate(self._expert_units):
-            cost = np.ascontiguousarray(costs[k, :, :len(expert)])
-            path = _dtw_path(cost)
-            assignment = path / path.sum(axis=1, keepdims=True)
-            rewards.append(-(assignment * cost).sum(axis=1))
-            plans.append(assignment)
-            matched.append(cost)
-        return _best(rewards, plans, matched)
+    def match(self, cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        path = _dtw_path(cost)
+        assignment = path / path.sum(axis=1, keepdims=True)
+        return -(assignment * cost).sum(axis=1), assignment
 
 
 @numba.njit(cache=True)
@@ -247,7 +259,7 @@ def _orca_coverage(probability: np.ndarray) -> np.ndarray:  # pragma: no cover -
     return covered
 
 
-class ORCARewarder:
+class ORCARewarder(_CosineMatching):
     """ORCA (ordered coverage alignment): how surely the agent has covered every demo state, in order.
 
     With ``p = exp(-C / tau)``, ``covered[i, j] = max(covered[i-1, j], covered[i, j-1] * p[i, j])``:
@@ -265,24 +277,14 @@ class ORCARewarder:
 
     def __init__(self, experts: Sequence[np.ndarray], expert_weights: Sequence[np.ndarray | None] | None = None, *,
                  tau: float = 1.0) -> None:
-        if len(experts) == 0:
-            raise ValueError("`experts` must hold at least one demonstration")
         if tau <= 0:
             raise ValueError(f"`tau` must be > 0, got {tau}")
+        super().__init__(experts, expert_weights)
         self.tau = float(tau)
-        self._expert_units = _expert_units(experts)
-        _demo_weights(expert_weights, [len(e) for e in self._expert_units])
 
-    def __call__(self, agent: np.ndarray) -> DemoMatch:
-        costs = _costs_against(_unit_rows(_check_features("agent", agent)), self._expert_units)
-        rewards, plans, matched = [], [], []
-        for k, expert in enumerate(self._expert_units):
-            cost = np.ascontiguousarray(costs[k, :, :len(expert)])
-            covered = _orca_coverage(np.exp(-cost / self.tau))
-            rewards.append(covered[:, -1].copy())
-            plans.append(covered)
-            matched.append(cost)
-        return _best(rewards, plans, matched)
+    def match(self, cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        covered = _orca_coverage(np.exp(-cost / self.tau))
+        return covered[:, -1].copy(), covered
 
 
 @numba.njit(cache=True)
