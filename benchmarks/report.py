@@ -168,13 +168,15 @@ def reward_families_table(data: dict[str, Any]) -> str:
 
 
 def bc_screen_table(data: dict[str, Any]) -> str:
-    """benchmarks/bc_screen.py: BC's success from one demo on every task, lowest first."""
+    """benchmarks/bc_screen.py: BC's success from one demo on every task, in bands, each task with its success."""
     rows = sorted(data["tasks"], key=lambda r: (r["success"], r["task"]))
-    lines = ["| task | BC success (50 episodes) | mean return | demo steps |", "|---|---|---|---|"]
-    for row in rows:
-        lines.append(f"| {row['task']} | {row['success']:.2f} | {row['mean_return']:.0f} | {row['demo_steps']} |")
-    low = [r["task"] for r in rows if r["success"] <= 0.2]
-    return "\n".join(lines) + f"\n\n{len(low)} of {len(rows)} tasks at 0.20 or less."
+    bands = [("0.20 or less", 0.0, 0.2), ("0.21-0.79", 0.2, 0.8), ("0.80 or more", 0.8, 1.0)]
+    lines = ["| BC success | tasks | each task's success |", "|---|---|---|"]
+    for name, low, high in bands:
+        inside = [r for r in rows if (low < r["success"] <= high) or (low == 0.0 and r["success"] == 0.0)]
+        cells = ", ".join(f"{r['task'].removesuffix('-v3')} {r['success']:.2f}" for r in inside)
+        lines.append(f"| {name} | {len(inside)} | {cells} |")
+    return "\n".join(lines)
 
 
 TABLES: dict[str, Callable[[dict[str, Any]], str]] = {

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from clitools import invoke
 
+from koi_sb3.keystates.semantic import InfoFlagSemantic
 from koi_sb3.runs.config import TrainConfig
 from koi_sb3.suites.metaworld import collect_expert_demos, progress_flags
 from koi_sb3.suites.metaworld.env import PAPER_TASKS, available_tasks
@@ -46,6 +47,7 @@ def test_every_task_has_a_successful_expert_demo_and_the_second_object_slot_is_k
         assert demo.infos["success"].any(), task
         flags = progress_flags([demo])
         assert flags[-1] == "success" and len(set(flags)) == len(flags), (task, flags)
+        InfoFlagSemantic(flags)(demo)  # one key state per flag, strictly increasing
         if np.any(demo.observations[:, 11:18] != 0):
             second_object.add(task)
     assert second_object == set(SECOND_OBJECT_TASKS)
@@ -61,8 +63,11 @@ def test_progress_flags_need_every_demo_to_reach_a_signal():
     reaches_both = demo([0, 1, 1, 1], [0, 0, 1, 1])
     grasps_first = demo([0, 0, 1, 1], [0, 1, 1, 1])
     assert progress_flags([reaches_both]) == ("near_object", "grasp_success", "success")
-    assert progress_flags([reaches_both, grasps_first]) == ("near_object", "grasp_success", "success")
+    # the two demos reach them in opposite orders: one key state per flag cannot be in time order in both
+    assert progress_flags([reaches_both, grasps_first]) == ("near_object", "success")
     assert progress_flags([reaches_both, demo([1, 1, 1, 1], [0, 0, 1, 1])]) == ("grasp_success", "success")
+    assert progress_flags([demo([0, 1, 1, 1], [0, 1, 1, 1])]) == ("near_object", "success")  # together: the first
+    assert progress_flags([demo([0, 0, 0, 1], [0, 0, 0, 0])]) == ("success",)  # near only with the success
     assert progress_flags([Demonstration(np.zeros((3, 39)), np.zeros((2, 4)))]) == ("success",)
 
 

@@ -46,11 +46,14 @@ INFO_SIGNALS: tuple[str, ...] = ("near_object", "grasp_success", "success")
 
 def progress_flags(demos: Sequence[Demonstration], signals: Sequence[str] = INFO_SIGNALS) -> tuple[str, ...]:
     """The info signals that mark the subgoals the ``demos`` reach: those false at every demo's first step and
-    true at a later one, ordered by when they first turn true; ``success`` is always one.
+    true at a later one before the first success, ordered by when they first turn true; ``success`` is always
+    the last.
 
     A signal already true at the start marks nothing (``grasp_success`` is true from the first step on the tasks
-    without a grasp, ``near_object`` where the hand starts near the object). Demos that record none of the
-    signals give ``("success",)``, which :func:`koi_sb3.runs.pipeline.resolve_semantic` then turns into ``uvd``.
+    without a grasp, ``near_object`` where the hand starts near the object), nor one that first turns true with
+    or after the success (peg-insert-side's grasp registers only once the peg is in) or with an earlier signal.
+    Demos that record none of the signals give ``("success",)``, which
+    :func:`koi_sb3.runs.pipeline.resolve_semantic` then turns into ``uvd``.
 
     Example:
         >>> import numpy as np
@@ -58,6 +61,9 @@ def progress_flags(demos: Sequence[Demonstration], signals: Sequence[str] = INFO
         ...          "success": np.array([0, 0, 0, 1])}
         >>> demo = Demonstration(np.zeros((5, 39)), np.zeros((4, 4)), infos=infos)
         >>> progress_flags([demo])
+        ('near_object', 'success')
+        >>> late_grasp = dict(infos, grasp_success=np.array([0, 0, 0, 1]))  # with the success: no subgoal
+        >>> progress_flags([Demonstration(np.zeros((5, 39)), np.zeros((4, 4)), infos=late_grasp)])
         ('near_object', 'success')
     """
     first_true: dict[str, list[int]] = {}
@@ -71,8 +77,14 @@ def progress_flags(demos: Sequence[Demonstration], signals: Sequence[str] = INFO
         else:
             if demos:
                 first_true[signal] = steps
-    first_true.pop("success", None)
-    ordered = sorted(first_true, key=lambda s: (float(np.median(first_true[s])), signals.index(s)))
+    goal = first_true.pop("success", None)
+    ordered: list[str] = []
+    for signal in sorted(first_true, key=lambda s: (float(np.median(first_true[s])), signals.index(s))):
+        # Kept only where, in every demo, it turns true after the signals kept so far and before the success.
+        later = all(first_true[signal][k] > max([first_true[o][k] for o in ordered], default=-1)
+                    for k in range(len(demos)))
+        if later and (goal is None or all(step < end for step, end in zip(first_true[signal], goal, strict=True))):
+            ordered.append(signal)
     return (*ordered, "success")
 
 
