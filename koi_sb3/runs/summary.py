@@ -133,7 +133,7 @@ def _pooled_stat(parts: Sequence[tuple[int, Mapping[str, float]]]) -> dict[str, 
 
 def pool_records(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """One :func:`summarise_runs` record from records of one task and label that hold *disjoint* seeds (for
-    instance two batches of seeds run in different sessions): per-seed lists are joined, means and stds over
+    instance two batches of seeds run at different times): per-seed lists are joined, means and stds over
     seeds are those of all the seeds together.
 
     Example:
