@@ -42,8 +42,8 @@ from koi_sb3.ot.rewards import (
     OTResult,
     OTRewarder,
     _check_features,
-    _check_weights,
     _costs_against,
+    _demo_weights,
     _expert_units,
     _kernel,
     _sinkhorn_scalings,
@@ -79,13 +79,6 @@ def _best(rewards: Sequence[np.ndarray], plans: Sequence[np.ndarray], costs: Seq
     result = OTResult(rewards=rewards[best], plan=plans[best], cost=costs[best],
                       total_cost=float((plans[best] * costs[best]).sum()), marginal_error=error)
     return DemoMatch(rewards=rewards[best], demo_index=best, result=result, summed_rewards=summed)
-
-
-def _demo_weights(expert_weights: Sequence[np.ndarray | None] | None, widths: Sequence[int]) -> list[np.ndarray]:
-    weights: Sequence[np.ndarray | None] = [None] * len(widths) if expert_weights is None else expert_weights
-    if len(weights) != len(widths):
-        raise ValueError(f"got {len(widths)} demonstrations but {len(weights)} expert weight arrays")
-    return [_check_weights(f"expert_weights[{k}]", w, n) for k, (w, n) in enumerate(zip(weights, widths, strict=True))]
 
 
 def band_mask(steps: int, width: int, half_width: int) -> np.ndarray:

@@ -161,6 +161,14 @@ def _check_weights(name: str, weights: np.ndarray | None, length: int) -> np.nda
     return array / total
 
 
+def _demo_weights(expert_weights: Sequence[np.ndarray | None] | None, widths: Sequence[int]) -> list[np.ndarray]:
+    """Each demo's marginal, checked: ``expert_weights[k]`` ``(widths[k],)``, uniform where None."""
+    weights: Sequence[np.ndarray | None] = [None] * len(widths) if expert_weights is None else expert_weights
+    if len(weights) != len(widths):
+        raise ValueError(f"got {len(widths)} demonstrations but {len(weights)} expert weight arrays")
+    return [_check_weights(f"expert_weights[{k}]", w, n) for k, (w, n) in enumerate(zip(weights, widths, strict=True))]
+
+
 def ot_rewards(
     agent: np.ndarray,
     expert: np.ndarray,
@@ -395,17 +403,14 @@ class OTRewarder:
                  reg: float = 0.01, max_iter: int = 100, stop_threshold: float = 1e-9) -> None:
         if len(experts) == 0:
             raise ValueError("`experts` must hold at least one demonstration")
-        weights: Sequence[np.ndarray | None] = [None] * len(experts) if expert_weights is None else expert_weights
-        if len(weights) != len(experts):
-            raise ValueError(f"got {len(experts)} demonstrations but {len(weights)} expert weight arrays")
         if reg <= 0 or max_iter < 1:
             raise ValueError(f"`reg` must be > 0 and `max_iter` >= 1, got {reg} and {max_iter}")
         self.reg, self.max_iter, self.stop_threshold = reg, max_iter, stop_threshold
         self._expert_units = _expert_units(experts)
         self.widths = [len(e) for e in self._expert_units]
         self._nu = np.zeros((len(experts), max(self.widths)))  # (D, N_max): zero weight on padded columns
-        for k, (w, width) in enumerate(zip(weights, self.widths, strict=True)):
-            self._nu[k, :width] = _check_weights(f"expert_weights[{k}]", w, width)
+        for k, nu in enumerate(_demo_weights(expert_weights, self.widths)):
+            self._nu[k, :len(nu)] = nu
 
     def __call__(self, agent: np.ndarray) -> DemoMatch:
         """The rewards of one agent episode ``(T, d)`` against the best-matching demo."""
