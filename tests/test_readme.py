@@ -16,3 +16,10 @@ def test_readme_api_example_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     exec(compile(code, str(README), "exec"), {})
     assert (tmp_path / "koi_door_unlock.zip").exists() and (tmp_path / "demos" / "door-unlock.npz").exists()
+
+
+def test_the_docs_home_page_shows_the_readmes_tested_example():
+    """docs/index.md repeats the README's Python example; the one the test above runs must be the one it shows."""
+    index = README.parent / "docs" / "index.md"
+    pattern = r"```python\n(.*?)```"
+    assert re.findall(pattern, index.read_text(), flags=re.S) == re.findall(pattern, README.read_text(), flags=re.S)
