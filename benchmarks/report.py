@@ -25,7 +25,8 @@ FIGURES = REPO / "docs" / "figures"
 def source_line(data: dict[str, Any]) -> str:
     seconds = data.get("wall_seconds", data.get("seconds"))
     took = f", {seconds:.0f} s" if isinstance(seconds, int | float) and seconds else ""
-    return f"Command: `{data['command']}` ({data['machine']}, {data['date']}{took})."
+    made = f"Command: `{data['command']}`" if data["command"].startswith("python ") else f"Made: {data['command']}"
+    return f"{made} ({data['machine']}, {data['date']}{took})."
 
 
 def learning_table(data: dict[str, Any]) -> str:
@@ -39,6 +40,34 @@ def learning_table(data: dict[str, Any]) -> str:
         overall_cell = f"{overall['mean']:.2f} ± {overall['std']:.2f}" if overall else "-"
         lines.append(f"| {row['task']} | {row['method']} | {row['seeds']} | {cells} | {overall_cell} |")
     return "\n".join(lines)
+
+
+def pairs_table(data: dict[str, Any]) -> str:
+    """Records of one method against another per task (benchmarks/sample_efficiency.py's, merged or not): BC, each
+    method's mean success over all evaluations per seed, and the means over seeds."""
+    methods = sorted({r["method"] for r in data["results"]})
+    by_task: dict[str, dict[str, Any]] = {}
+    for record in data["results"]:
+        by_task.setdefault(record["task"], {})[record["method"]] = record
+    lines = ["| task | BC per seed | " + " | ".join(f"{m} per seed" for m in methods) + " | "
+             + " | ".join(f"{m}, mean" for m in methods) + " |", "|" + "---|" * (2 + 2 * len(methods))]
+    for task, records in sorted(by_task.items()):
+        first = records[methods[0]]
+        order = sorted(range(len(first["seed_ids"])), key=lambda i: first["seed_ids"][i])
+        bc = ", ".join(f"{first['bc_success'][i]:.2f}" for i in order)
+        per_seed, means = [], []
+        for method in methods:
+            record = records.get(method)
+            if record is None:
+                per_seed.append("-")
+                means.append("-")
+                continue
+            seeds = sorted(range(len(record["seed_ids"])), key=lambda i: record["seed_ids"][i])
+            per_seed.append(", ".join(f"{record['mean_success_per_seed'][i]:.3f}" for i in seeds))
+            means.append(f"{record['mean_success']['mean']:.3f}")
+        cells = " | ".join(per_seed + means)
+        lines.append(f"| {task.removesuffix('-v3')} | {bc} | {cells} |")
+    return "\n".join(lines) + "\n\nMean success over all evaluations (step 0 is BC), seeds in order of their id."
 
 
 def cost_tables(data: dict[str, Any]) -> str:
@@ -61,9 +90,11 @@ def cost_tables(data: dict[str, Any]) -> str:
             name = "drawer-open-v3, state obs" + (" + 84x84 render" if row["render"] else "")
             lines.append(f"| {name} | {row['bare_steps_per_s']:.0f} | {row['wrapped_steps_per_s']:.0f} | "
                          f"{row['overhead']:.1%} | {row['ot_ms_per_episode']:.2f} |")
-    if "training" in data:
-        training = data["training"]
-        lines += ["", "| algorithm | env steps/s | wall time per step against DDPG |", "|---|---|---|",
+    # cost.py writes one training comparison; --training-only one per layer width.
+    trainings = data.get("training", [])
+    for training in trainings if isinstance(trainings, list) else [trainings]:
+        width = f", {training['width']} units" if "width" in training else ""
+        lines += ["", f"| algorithm{width} | env steps/s | wall time per step against DDPG |", "|---|---|---|",
                   f"| SB3 DDPG | {training['ddpg']['steps_per_s']:.1f} | 1.00 |",
                   f"| KOIDDPG, Q-filtered BC term | {training['koiddpg']['steps_per_s']:.1f} | "
                   f"{training['wall_time_ratio']:.2f} |",
@@ -201,6 +232,8 @@ def table(name: str) -> str:
         raise SystemExit(f"no results file {path}; the results files are: {known}")
     data = json.loads(path.read_text())
     script = Path(shlex.split(data["command"])[1]).name if data["command"].startswith("python ") else ""
+    if script not in TABLES and "sources" in data:  # records merged from several sample_efficiency.py files
+        return f"<!-- from docs/results/{path.name} -->\n{pairs_table(data)}\n\n{source_line(data)}"
     if script not in TABLES:
         raise SystemExit(f"{path.name} was written by {data['command']!r}, which has no table here "
                          f"(tables: {', '.join(TABLES)})")
