@@ -166,3 +166,22 @@ def test_reward_families_scores_noisy_bc_episodes_of_a_screen_run(demo_file, tmp
     assert record["episodes"] == 6 and set(record["rewards"]) == set(script.SCORERS)
     summary = script.summarise([record])
     assert set(summary) == set(script.SCORERS) and all("spearman_interval" in e for e in summary.values())
+
+
+def test_every_table_the_results_page_names_prints_from_its_results_file(monkeypatch):
+    """Each `python benchmarks/report.py NAME ...` of docs/results.md prints a table, and each figure redraws."""
+    import re
+
+    monkeypatch.syspath_prepend(str(SCRIPTS))
+    report = load_script("report")
+    page = (SCRIPTS.parent / "docs" / "results.md").read_text()
+    names = {n for line in re.findall(r"report\.py ((?:[a-z0-9_]+ ?)+)`", page) for n in line.split()}
+    assert {"paper_tasks_koi_rot", "cost", "bc_screen", "reward_families", "learner_equality"} <= names
+    for name in sorted(names):
+        table = report.table(name)
+        assert table.count("\n|") >= 2, name  # a header, its rule and rows
+    figures = re.findall(r"report\.py --figure ([a-z0-9_]+)", page)
+    assert figures == ["bin_picking_koi"]
+    from koi_sb3.runs.plots import read_learning_curve_csv  # the figure's data reads back as its rows
+
+    assert read_learning_curve_csv(SCRIPTS.parent / "docs" / "figures" / f"{figures[0]}.csv")[0]["method"] == "koi"
