@@ -210,9 +210,44 @@ def bc_screen_table(data: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def sweep_table(data: dict[str, Any]) -> str:
+    """benchmarks/sweep_results.py: per task and setting, each seed's BC and final success and the IQMs over seeds
+    with their 95% intervals; then the probability of improvement of each comparison asked for."""
+
+    def cell(interval: dict[str, float] | None) -> str:
+        return "-" if interval is None else f"{interval['point']:.2f} [{interval['low']:.2f}, {interval['high']:.2f}]"
+
+    def per_seed(record: dict[str, Any], key: str) -> str:
+        order = sorted(range(len(record["seed_ids"])), key=lambda i: record["seed_ids"][i])
+        return ", ".join("-" if record[key][i] is None else f"{record[key][i]:.2f}" for i in order)
+
+    lines = ["| task | setting | seeds | BC per seed | final per seed | final, IQM [95% CI] "
+             "| actor alone final, IQM | mean over the evaluations, IQM |", "|" + "---|" * 8]
+    for r in sorted(data["records"], key=lambda r: (r["task"], r["method"])):
+        intervals, seeds = r["intervals"], ", ".join(map(str, sorted(r["seed_ids"])))
+        lines.append(f"| {r['task'].removesuffix('-v3')} | {r['method']} | {seeds} | {per_seed(r, 'bc_success')} "
+                     f"| {per_seed(r, 'final_per_seed')} | {cell(intervals['final'])} "
+                     f"| {cell(intervals['actor final'])} | {cell(intervals['all evaluations'])} |")
+    if data["comparisons"]:
+        names = {"final_per_seed": "final", "mean_success_per_seed": "mean over the evaluations",
+                 "actor_final_per_seed": "actor alone final",
+                 "actor_mean_success_per_seed": "actor alone, mean over the evaluations"}
+        lines += ["", "| task | method vs baseline | score | seeds | paired | P(method ahead) [95% CI] | decided |",
+                  "|" + "---|" * 7]
+        for c in data["comparisons"]:
+            lines.append(f"| {c['task'].removesuffix('-v3')} | {c['method']} vs {c['baseline']} | {names[c['score']]} "
+                         f"| {c['seeds'][0]} | {'yes' if c['paired'] else 'no'} "
+                         f"| {cell(c['probability_of_improvement'])} | {'yes' if c['decided'] else 'no'} |")
+    finished = data["runs"]
+    lines += ["", f"Finished runs: {finished['finished']} of the spec's {finished['in_spec']} "
+              f"({data['spec']}); code revisions: {', '.join(r[:7] for r in data['revisions'])}."]
+    return "\n".join(lines)
+
+
 TABLES: dict[str, Callable[[dict[str, Any]], str]] = {
     "reward_families.py": reward_families_table,
     "bc_screen.py": bc_screen_table,
+    "sweep_results.py": sweep_table,
     "sample_efficiency.py": learning_table,
     "cost.py": cost_tables,
     "learner_equality.py": learner_equality_table,

@@ -168,6 +168,40 @@ def test_reward_families_scores_noisy_bc_episodes_of_a_screen_run(demo_file, tmp
     assert set(summary) == set(script.SCORERS) and all("spearman_interval" in e for e in summary.values())
 
 
+def test_sweep_results_count_finished_runs_only_and_compare_paired_seeds(tmp_path, monkeypatch):
+    """Run directories where a [[grid]] spec puts them: a finished run counts, one still going does not; the
+    comparisons are paired on the seeds' shared BC, and the table prints every setting."""
+    spec_path = tmp_path / "spec.toml"
+    spec_path.write_text(f"root = {json.dumps(str(tmp_path / 'out'))}\n[[grid]]\nmethod = ['koi', 'rot']\n"
+                         "seed = [0, 1, 2]\n[[grid]]\nmethod = ['rot']\nreward = ['pwil']\nseed = [0]\n"
+                         "[fixed]\nsteps = 20\n")
+    from koi_sb3.runs.sweep import load_spec
+
+    for run in load_spec(spec_path).runs():
+        if run.label == "koi" and run.config.seed == 2:
+            continue  # never started
+        run.run_dir.mkdir(parents=True)
+        (run.run_dir / "config.json").write_text(json.dumps({"task": run.config.task, "seed": run.config.seed,
+                                                             "git_revision": "abc1234" + "0" * 33}))
+        final = {"koi": 0.8, "rot": 0.6, "rot reward=pwil": 0.7}[run.label]
+        (run.run_dir / "evaluations.csv").write_text(
+            f"step,success_rate,mean_return,episodes\n0,0.1,{10 + run.config.seed},10\n20,{final},5.0,10\n")
+        if not (run.label == "rot" and run.config.seed == 1):  # still going: no final model
+            (run.run_dir / "final_model.zip").write_bytes(b"")
+    monkeypatch.syspath_prepend(str(SCRIPTS))
+    script, report = load_script("sweep_results"), load_script("report")
+    results = script.sweep_results(spec_path, [("koi", "rot")])
+    assert results["runs"] == {"finished": 5, "in_spec": 7} and results["revisions"] == ["abc1234" + "0" * 33]
+    seeds = {r["method"]: r["seed_ids"] for r in results["records"]}
+    assert seeds == {"koi": [0, 1], "rot": [0, 2], "rot reward=pwil": [0]}
+    final = next(c for c in results["comparisons"] if c["score"] == "final_per_seed")
+    assert final["paired"] and final["seeds"] == [1, 1] and not final["decided"]  # seed 0 is the only pair
+    table = report.sweep_table(results)
+    assert "| rot reward=pwil | 0 | 0.10 | 0.70 |" in table and "Finished runs: 5 of the spec's 7" in table
+    with pytest.raises(SystemExit, match="no finished runs of dtw"):
+        script.sweep_results(spec_path, [("koi", "dtw")])
+
+
 def test_every_table_the_results_page_names_prints_from_its_results_file(monkeypatch):
     """Each `python benchmarks/report.py NAME ...` of docs/results.md prints a table, and each figure redraws."""
     import re

@@ -9,7 +9,7 @@ import pytest
 
 from koi_sb3.runs.evaluation import record_evaluation
 from koi_sb3.runs.plots import learning_curve_data
-from koi_sb3.runs.statistics import compare_records, interquartile_mean, probability_of_improvement
+from koi_sb3.runs.statistics import compare_records, enough_seeds, interquartile_mean, probability_of_improvement
 from koi_sb3.runs.summary import summarise_runs
 
 
@@ -118,3 +118,19 @@ def test_compare_records_pairs_seeds_that_start_from_one_bc(tmp_path):
     other = [make_run(tmp_path, "rot2", s, [0.1, 0.3], [0.1, 0.3], bc_return=99.0) for s in range(4)]
     records = summarise_runs({("t", "koi"): koi, ("t", "rot2"): other}, [10])
     assert not compare_records(records, "koi", "rot2", score="final_per_seed", reps=200)[0]["paired"]
+
+
+def test_seeds_too_few_to_decide_anything_are_not_decided(tmp_path):
+    """Two seeds that agree bootstrap to an interval of width 0; only six paired seeds all on one side pass the
+    exact sign test at 5%, and only then does a comparison count as decided."""
+    def records(seeds):
+        koi = [make_run(tmp_path, f"koi{seeds}", s, [0.1, 0.9], [0.1, 0.3], bc_return=10 + s) for s in range(seeds)]
+        rot = [make_run(tmp_path, f"rot{seeds}", s, [0.1, 0.5], [0.1, 0.3], bc_return=10 + s) for s in range(seeds)]
+        return summarise_runs({("t", "koi"): koi, ("t", "rot"): rot}, [10])
+
+    two = compare_records(records(2), "koi", "rot", score="final_per_seed", reps=200)[0]
+    assert two["paired"] and two["probability_of_improvement"] == {"point": 1.0, "low": 1.0, "high": 1.0}
+    assert not two["decided"]
+    assert not compare_records(records(5), "koi", "rot", score="final_per_seed", reps=200)[0]["decided"]
+    assert compare_records(records(6), "koi", "rot", score="final_per_seed", reps=200)[0]["decided"]
+    assert [enough_seeds(n, n, paired=False) for n in (3, 4)] == [False, True]

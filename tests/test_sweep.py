@@ -58,6 +58,30 @@ def test_seeds_share_a_setting_and_a_changed_setting_gets_a_new_directory(tmp_pa
     assert [r.label for r in labelled.runs()] == ["koi features=standardized", "koi features=relative"]
 
 
+def test_several_grids_give_the_union_of_their_runs_each_once(tmp_path):
+    spec = tmp_path / "two.toml"
+    spec.write_text(textwrap.dedent(f"""\
+        root = {toml_value(str(tmp_path / "out"))}
+        [[grid]]
+        method = ["koi", "rot"]
+        seed = [0, 1]
+        [[grid]]
+        method = ["rot"]
+        reward = ["ot", "pwil"]
+        seed = [1, 2]
+        [fixed]
+        steps = 500
+        """))
+    runs = load_spec(spec).runs()
+    assert [(r.label, r.config.reward, r.config.seed) for r in runs] == [
+        ("koi", "ot", 0), ("koi", "ot", 1), ("rot", "ot", 0), ("rot", "ot", 1),  # rot seed 1 is the first grid's
+        ("rot reward=ot", "ot", 2), ("rot reward=pwil", "pwil", 1), ("rot reward=pwil", "pwil", 2)]
+    assert len({r.run_dir for r in runs}) == len(runs)
+    one = SweepSpec.from_dict({"root": str(tmp_path / "out"), "grid": {"method": ["koi", "rot"], "seed": [0, 1]},
+                               "fixed": {"steps": 500}})
+    assert [r.run_dir for r in one.runs()] == [r.run_dir for r in runs[:4]]  # a table and one [[grid]] agree
+
+
 def test_a_sweep_over_a_gymnasium_env(tmp_path):
     spec = write_spec(tmp_path / "pendulum.toml", tmp_path / "out", {"method": ["koi", "rot"]},
                       {"suite": "gymnasium", "task": "Pendulum-v1", "demos": "demos.npz", "semantic": "uniform"},
@@ -79,6 +103,9 @@ def test_a_sweep_over_a_gymnasium_env(tmp_path):
     ("protocol = 'easy'\n", "unknown protocol 'easy'"),
     ("[grid]\ntask = ['drawer-opne-v3']\n", "unknown Meta-World task 'drawer-opne-v3'"),
     ("[grid]\nseed = [0, 0]\n", "resolve to the same config"),
+    ("grid = 3\n", "[grid] must be a table of config fields, or [[grid]] several; got 3"),
+    ("[[grid]]\nseed = [0]\n[[grid]]\nseed = [1]\n[fixed]\nseed = 2\n", "`seed` is in both [grid] and [fixed]"),
+    ("[[grid]]\nseed = [0]\n[[grid]]\nmethod = ['gail']\n", "unknown method 'gail'"),
     ("protocol = 'native'\n[fixed]\nsuite = 'gymnasium'\ntask = 'Pendulm-v1'\n", "unknown gymnasium env 'Pendulm-v1'"),
     ("[fixed]\nsuite = 'gymnasium'\ntask = 'Pendulum-v1'\n", "unknown protocol for suite gymnasium 'paper'"),
     ("[grid\nseed = [0]\n", "is not valid TOML"),

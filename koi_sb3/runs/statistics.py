@@ -22,6 +22,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from collections.abc import Mapping, Sequence
@@ -30,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Interval", "compare_records", "interquartile_mean", "probability_of_improvement", "record_intervals"]
+__all__ = ["Interval", "compare_records", "enough_seeds", "interquartile_mean", "probability_of_improvement",
+           "record_intervals"]
 
 REPS = 5000  # bootstrap replications: intervals stable to about 0.01 at 8 seeds
 
@@ -125,7 +127,7 @@ def compare_records(records: Sequence[Mapping[str, Any]], method: str, baseline:
 
     Seeds are matched by ``seed_ids``; the comparison is paired when every matched pair started from the same BC
     (equal step-0 returns, ``bc_return_per_seed``). ``decided``: the interval excludes 0.5 or is narrower than
-    +-0.1.
+    +-0.1, with enough seeds to decide anything (:func:`enough_seeds`).
     """
     by_key = {(r["task"], r["method"]): r for r in records}
     rows = []
@@ -147,8 +149,24 @@ def compare_records(records: Sequence[Mapping[str, Any]], method: str, baseline:
                      "seeds": [len(x), len(y)], "iqm": asdict(interquartile_mean(x.astype(float), reps=reps)),
                      "baseline_iqm": asdict(interquartile_mean(y.astype(float), reps=reps)),
                      "probability_of_improvement": asdict(improvement),
-                     "decided": improvement.excludes(0.5) or improvement.high - improvement.low < 0.2})
+                     "decided": enough_seeds(len(x), len(y), paired=same_bc)
+                     and (improvement.excludes(0.5) or improvement.high - improvement.low < 0.2)})
     return rows
+
+
+def enough_seeds(seeds: int, baseline_seeds: int, *, paired: bool) -> bool:
+    """Whether the samples are large enough that the most lopsided outcome would pass an exact test at 5%: the
+    sign test of the paired seeds, or Mann-Whitney's test of the two methods' runs.
+
+    The bootstrap cannot tell: two seeds that agree resample to an interval of width 0. Paired, it takes 6
+    seeds (all 6 ahead: p = 2 / 2**6 = 0.031); unpaired, 4 runs a side (p = 2 / C(8, 4) = 0.029).
+
+    Example:
+        >>> enough_seeds(5, 5, paired=True), enough_seeds(6, 6, paired=True), enough_seeds(4, 4, paired=False)
+        (False, True, True)
+    """
+    lopsided = 2 * 0.5 ** seeds if paired else 2 / math.comb(seeds + baseline_seeds, seeds)
+    return lopsided < 0.05
 
 
 SCORES = {"final": "final_per_seed", "all evaluations": "mean_success_per_seed",

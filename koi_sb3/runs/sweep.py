@@ -17,6 +17,9 @@ protocol preset and the output root. Every key under ``[grid]`` and ``[fixed]`` 
     steps = 100000
     eval_every = 10000
 
+Several grids, ``[[grid]]`` tables, give the union of their cross products (KOI and ROT on four tasks,
+say, and two more rewards on two of them); a run two grids share is one run.
+
 A run lives in ``ROOT/TASK/METHOD-SETTING/seedS``, where SETTING is a stable hash of the
 resolved config without its seed: the seeds of one setting sit side by side, and a changed
 setting (any field, the budget too) gets a new directory instead of reusing an old one.
@@ -106,7 +109,7 @@ class SweepSpec:
 
     root: Path
     protocol: str = "paper"
-    grid: dict[str, tuple[Any, ...]] = field(default_factory=dict)
+    grids: tuple[dict[str, tuple[Any, ...]], ...] = ({},)
     fixed: dict[str, Any] = field(default_factory=dict)
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)
 
@@ -122,29 +125,26 @@ class SweepSpec:
         workers = data.get("workers", os.cpu_count() or 1)
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise ValueError(f"{source}: `workers` takes an integer >= 1; got {workers!r}")
-        grid_table, fixed_table = data.get("grid", {}), data.get("fixed", {})
-        for table, value in (("grid", grid_table), ("fixed", fixed_table)):
-            if not isinstance(value, dict):
-                raise ValueError(f"{source}: [{table}] must be a table of config fields; got {value!r}")
-        grid: dict[str, tuple[Any, ...]] = {}
-        for key, values in grid_table.items():
-            if not isinstance(values, list) or not values:
-                raise ValueError(f"{source}: [grid] {key} takes a non-empty list of values; got {values!r}")
-            try:
-                grid[key] = tuple(checked_field_value(key, value) for value in values)
-            except ValueError as error:
-                raise ValueError(f"{source}: [grid] {error}") from None
+        grid_tables, fixed_table = data.get("grid", {}), data.get("fixed", {})
+        if isinstance(grid_tables, dict):
+            grid_tables = [grid_tables]
+        if not isinstance(grid_tables, list) or not grid_tables or not all(isinstance(t, dict) for t in grid_tables):
+            raise ValueError(f"{source}: [grid] must be a table of config fields, or [[grid]] several; "
+                             f"got {grid_tables!r}")
+        if not isinstance(fixed_table, dict):
+            raise ValueError(f"{source}: [fixed] must be a table of config fields; got {fixed_table!r}")
+        grids = tuple(_checked_grid(table, source) for table in grid_tables)
         fixed: dict[str, Any] = {}
         for key, value in fixed_table.items():
-            if key in grid:
+            if any(key in grid for grid in grids):
                 raise ValueError(f"{source}: `{key}` is in both [grid] and [fixed]; keep it in one")
             try:
                 fixed[key] = checked_field_value(key, value)
             except ValueError as error:
                 raise ValueError(f"{source}: [fixed] {error}") from None
-        if "protocol" in grid or "protocol" in fixed:
+        if any("protocol" in grid for grid in grids) or "protocol" in fixed:
             raise ValueError(f"{source}: set the protocol with the top-level `protocol` key, not in [grid] or [fixed]")
-        spec = cls(root=Path(data.get("root", Path("runs") / "sweeps" / name)), protocol=protocol, grid=grid,
+        spec = cls(root=Path(data.get("root", Path("runs") / "sweeps" / name)), protocol=protocol, grids=grids,
                    fixed=fixed, workers=workers)
         try:
             runs = spec.runs()  # every combination must be a valid config (an unknown method, say)
@@ -157,22 +157,39 @@ class SweepSpec:
         return spec
 
     def runs(self) -> list[SweepRun]:
-        """Every combination of the grid, in the spec's order (the last key varies fastest)."""
-        keys = list(self.grid)
-        runs = []
-        for values in itertools.product(*(self.grid[key] for key in keys)):
-            chosen = dict(zip(keys, values, strict=True))
-            settings = {"torch_threads": 1, **self.fixed, **chosen}
-            config = config_for_protocol(self.protocol, **settings)
-            setting = f"{config.method}-{setting_id(config)}"
-            varied = " ".join(f"{key}={_show(value)}" for key, value in chosen.items()
-                              if key not in ("task", "method", "seed"))
-            runs.append(SweepRun(config, self.root / config.task / setting / f"seed{config.seed}",
-                                 f"{config.method} {varied}".strip()))
-        directories = [run.run_dir for run in runs]
-        if len(set(directories)) != len(directories):
-            raise ValueError("two runs of the grid resolve to the same config: a [grid] list repeats a value")
-        return runs
+        """Every combination of each grid, in the spec's order (the last key varies fastest); a run an earlier
+        grid has is not repeated."""
+        runs: dict[Path, SweepRun] = {}
+        for grid in self.grids:
+            keys = list(grid)
+            combinations = list(itertools.product(*(grid[key] for key in keys)))
+            directories = set()
+            for values in combinations:
+                chosen = dict(zip(keys, values, strict=True))
+                settings = {"torch_threads": 1, **self.fixed, **chosen}
+                config = config_for_protocol(self.protocol, **settings)
+                setting = f"{config.method}-{setting_id(config)}"
+                varied = " ".join(f"{key}={_show(value)}" for key, value in chosen.items()
+                                  if key not in ("task", "method", "seed"))
+                run_dir = self.root / config.task / setting / f"seed{config.seed}"
+                directories.add(run_dir)
+                runs.setdefault(run_dir, SweepRun(config, run_dir, f"{config.method} {varied}".strip()))
+            if len(directories) != len(combinations):
+                raise ValueError("two runs of the grid resolve to the same config: a [grid] list repeats a value")
+        return list(runs.values())
+
+
+def _checked_grid(table: dict[str, Any], source: str) -> dict[str, tuple[Any, ...]]:
+    """One ``[grid]`` table's lists, each value type-checked as its config field."""
+    grid: dict[str, tuple[Any, ...]] = {}
+    for key, values in table.items():
+        if not isinstance(values, list) or not values:
+            raise ValueError(f"{source}: [grid] {key} takes a non-empty list of values; got {values!r}")
+        try:
+            grid[key] = tuple(checked_field_value(key, value) for value in values)
+        except ValueError as error:
+            raise ValueError(f"{source}: [grid] {error}") from None
+    return grid
 
 
 def _show(value: Any) -> str:
