@@ -140,7 +140,7 @@ def sweep(
              "improvement of the first over the second per task, paired where their seeds start from one BC.")]
     = None,
 ) -> None:
-    """Run every combination of a spec's [grid] (each a `koi-sb3 train` run directory), then summarise."""
+    """Run every combination of a spec's [grid] (or of each [[grid]]), each a `koi-sb3 train` run directory, then summarise."""
     from koi_sb3.runs.sweep import BACKENDS, load_spec, read_comparisons, run_status, run_sweep, summarise_sweep
 
     if backend not in BACKENDS:
