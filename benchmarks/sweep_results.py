@@ -27,35 +27,28 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def sweep_results(spec_path: Path, compare: list[tuple[str, str]]) -> dict[str, Any]:
-    """The finished runs of the spec at ``spec_path``: ``records`` (with their ``intervals``), ``comparisons`` of
-    each ``(method, baseline)``, the code ``revisions`` they ran and how many ``runs`` finished."""
-    from koi_sb3.runs.statistics import SCORES, compare_records, record_intervals
-    from koi_sb3.runs.summary import report_steps_for, summarise_runs
-    from koi_sb3.runs.sweep import load_spec, run_status
+    """The spec's finished runs, as :func:`koi_sb3.runs.sweep.summarise_sweep` finds them: ``records`` with their
+    ``intervals``, ``comparisons`` of each ``(method, baseline)``, the code ``revisions`` the runs ran and how many
+    ``runs`` finished."""
+    from koi_sb3.runs.statistics import REPS
+    from koi_sb3.runs.sweep import load_spec, run_status, summarise_sweep
 
     spec = load_spec(spec_path)
-    runs = spec.runs()
-    finished = [run for run in runs if run_status(run.run_dir) == "done"]
+    finished = [run for run in spec.runs() if run_status(run.run_dir) == "done"]
     if not finished:
         raise SystemExit(f"no finished runs under {spec.root}: run `koi-sb3 sweep {spec_path}`")
-    groups: dict[tuple[str, str], list[Path]] = {}
-    for run in finished:
-        groups.setdefault((run.config.task, run.label), []).append(run.run_dir)
-    records = summarise_runs(groups, report_steps_for(max(run.config.steps for run in finished)))
-    labels = {record["method"] for record in records}
+    labels = {run.label for run in finished}
     for pair in compare:
         unknown = [label for label in pair if label not in labels]
         if unknown:
             raise SystemExit(f"--compare {shlex.join(pair)}: no finished runs of {', '.join(unknown)}; "
                              f"the settings are {', '.join(sorted(labels))}")
-    for record in records:
-        record["intervals"] = record_intervals(record)
-    comparisons = [row for method, baseline in compare for score in SCORES.values()
-                   for row in compare_records(records, method, baseline, score=score)]
+    summary = summarise_sweep(spec, write=False, compare=compare, finished_only=True, reps=REPS)
     revisions = sorted({json.loads((run.run_dir / "config.json").read_text()).get("git_revision") or "unknown"
                         for run in finished})
-    return {"spec": str(spec_path), "revisions": revisions, "runs": {"finished": len(finished), "in_spec": len(runs)},
-            "records": records, "comparisons": comparisons}
+    return {"spec": str(spec_path), "revisions": revisions,
+            "runs": {"finished": summary.finished, "in_spec": summary.runs},
+            "records": summary.records, "comparisons": summary.comparisons}
 
 
 def main() -> None:

@@ -140,8 +140,9 @@ def sweep(
              "improvement of the first over the second per task, paired where their seeds start from one BC.")]
     = None,
 ) -> None:
-    """Run every combination of a spec's [grid] (or of each [[grid]]), each a `koi-sb3 train` run directory, then summarise."""
-    from koi_sb3.runs.sweep import BACKENDS, load_spec, read_comparisons, run_status, run_sweep, summarise_sweep
+    """Run every combination of a spec's [grid] (or of each [[grid]]), each a `koi-sb3 train` run directory,
+    then summarise."""
+    from koi_sb3.runs.sweep import BACKENDS, load_spec, run_status, run_sweep, summarise_sweep
 
     if backend not in BACKENDS:
         raise ValueError(f"unknown --backend {backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -175,14 +176,15 @@ def sweep(
     labels = {run.label for run in runs}
     if compare is not None and not set(compare) <= labels:
         raise ValueError(f"--compare {' '.join(compare)}: the spec's settings are {', '.join(sorted(labels))}")
-    records, failed = summarise_sweep(spec, compare=compare)
-    print_summary(records)
-    print_statistics(records, read_comparisons(spec) if compare is not None else [])
-    for run, error in failed:
+    found = summarise_sweep(spec, compare=[compare] if compare is not None else [])
+    print_summary(found.records)
+    print_statistics(found.records, found.comparisons)
+    for run, error in found.failed:
         errors.print(f"[red]failed:[/red] {escape(str(run.run_dir))}: {escape(error)} (see error.txt there)")
-    if records:
-        console.print(f"wrote [bold]{escape(str(spec.root / 'summary.json'))}[/bold] and learning_curves.png there")
-    if failed:
+    if found.records:
+        console.print(f"{found.finished} of {found.runs} runs finished; the IQMs and comparisons count those. "
+                      f"Wrote [bold]{escape(str(spec.root / 'summary.json'))}[/bold] and learning_curves.png there")
+    if found.failed:
         raise typer.Exit(1)
 
 
@@ -211,11 +213,12 @@ def print_statistics(records: list[dict[str, Any]], comparisons: list[dict[str, 
     """IQM over seeds with 95% stratified bootstrap intervals, and the probability of improvement (rliable)."""
     if not records:
         return
-    table = Table("task", "setting", "final IQM [95% CI]", "all evals IQM", "actor final IQM", "actor all evals IQM")
+    table = Table("task", "setting", "finished seeds", "final IQM [95% CI]", "all evals IQM", "actor final IQM",
+                  "actor all evals IQM")
     for record in records:
         cells = [_interval_cell(record["intervals"][name])
                  for name in ("final", "all evaluations", "actor final", "actor all evaluations")]
-        table.add_row(record["task"], escape(record["method"]), *cells)
+        table.add_row(record["task"], escape(record["method"]), str(len(record["finished_seed_ids"])), *cells)
     print_table(table)
     if not comparisons:
         return

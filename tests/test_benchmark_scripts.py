@@ -175,19 +175,15 @@ def test_sweep_results_count_finished_runs_only_and_compare_paired_seeds(tmp_pat
     spec_path.write_text(f"root = {json.dumps(str(tmp_path / 'out'))}\n[[grid]]\nmethod = ['koi', 'rot']\n"
                          "seed = [0, 1, 2]\n[[grid]]\nmethod = ['rot']\nreward = ['pwil']\nseed = [0]\n"
                          "[fixed]\nsteps = 20\n")
+    from run_dirs import write_run
+
     from koi_sb3.runs.sweep import load_spec
 
     for run in load_spec(spec_path).runs():
         if run.label == "koi" and run.config.seed == 2:
             continue  # never started
-        run.run_dir.mkdir(parents=True)
-        (run.run_dir / "config.json").write_text(json.dumps({"task": run.config.task, "seed": run.config.seed,
-                                                             "git_revision": "abc1234" + "0" * 33}))
         final = {"koi": 0.8, "rot": 0.6, "rot reward=pwil": 0.7}[run.label]
-        (run.run_dir / "evaluations.csv").write_text(
-            f"step,success_rate,mean_return,episodes\n0,0.1,{10 + run.config.seed},10\n20,{final},5.0,10\n")
-        if not (run.label == "rot" and run.config.seed == 1):  # still going: no final model
-            (run.run_dir / "final_model.zip").write_bytes(b"")
+        write_run(run, final, finished=not (run.label == "rot" and run.config.seed == 1))  # rot seed 1 still going
     monkeypatch.syspath_prepend(str(SCRIPTS))
     script, report = load_script("sweep_results"), load_script("report")
     results = script.sweep_results(spec_path, [("koi", "rot")])

@@ -148,6 +148,26 @@ def test_local_sweep_runs_each_setting_reruns_nothing_and_summarises(tmp_path, d
     assert [o.status for o in run_sweep(runs)] == ["skipped", "skipped"]
 
 
+def test_the_summary_statistics_count_finished_runs_only(tmp_path):
+    """The table shows a run still going at its last evaluation; its IQM and the comparison leave it out."""
+    from run_dirs import write_run
+
+    spec_path = write_spec(tmp_path / "spec.toml", tmp_path / "out", {"method": ["koi", "rot"], "seed": [0, 1]},
+                           {"steps": 20})
+    for run in load_spec(spec_path).runs():
+        write_run(run, {"koi": 0.8, "rot": 0.6}[run.config.method] + 0.3 * (run.config.seed == 1),
+                  finished=not (run.config.method == "rot" and run.config.seed == 1))
+    result = invoke("sweep", spec_path, "--summary", "--compare", "koi", "rot")
+    assert result.exit_code == 0, result.output
+    assert "3 of 4 runs finished" in result.output
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    rot = next(r for r in summary["records"] if r["method"] == "rot")
+    assert rot["seed_ids"] == [0, 1] and rot["finished_seed_ids"] == [0]
+    assert rot["intervals"]["final"]["point"] == pytest.approx(0.6)  # seed 1's 0.9 is not final yet
+    assert {c["seeds"][0] for c in summary["comparisons"]} == {1} and summary["runs"] == {"finished": 3, "in_spec": 4}
+    assert invoke("sweep", spec_path, "--summary", "--compare", "koi", "dqn").exit_code == 2
+
+
 @pytest.mark.slow
 def test_a_failing_run_is_recorded_and_does_not_stop_the_others(tmp_path, demo_file):
     spec_path = write_spec(tmp_path / "spec.toml", tmp_path / "out",

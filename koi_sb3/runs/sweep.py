@@ -60,8 +60,8 @@ from typing import Any, Literal
 from koi_sb3._files import atomic_write_text
 from koi_sb3.runs.config import PROTOCOLS, TrainConfig, checked_field_value, config_for_protocol, config_from_json
 
-__all__ = ["BACKENDS", "RunOutcome", "SweepRun", "SweepSpec", "execute_run", "load_spec", "run_status",
-           "run_sweep", "setting_id", "summarise_sweep"]
+__all__ = ["BACKENDS", "RunOutcome", "SweepRun", "SweepSpec", "SweepSummary", "execute_run", "load_spec",
+           "run_status", "run_sweep", "setting_id", "summarise_sweep"]
 
 Backend = Literal["local", "ray"]
 BACKENDS: tuple[str, ...] = ("local", "ray")
@@ -354,38 +354,56 @@ def _run_on_ray(todo: list[tuple[dict[str, Any], str]], address: str | None, gpu
             finished(_failed_outside(run_dir, error))
 
 
-def read_comparisons(spec: SweepSpec) -> list[dict[str, Any]]:
-    """The ``comparisons`` the last summary wrote to ROOT/summary.json (none before one)."""
-    path = spec.root / "summary.json"
-    return json.loads(path.read_text()).get("comparisons", []) if path.is_file() else []
+@dataclass(frozen=True)
+class SweepSummary:
+    """What :func:`summarise_sweep` finds: the table's ``records``, the ``comparisons`` asked for, the runs that
+    ``failed`` (each with its error's last line), and how many runs have ``finished`` of the spec's ``runs``."""
+
+    records: list[dict[str, Any]]
+    comparisons: list[dict[str, Any]]
+    failed: list[tuple[SweepRun, str]]
+    finished: int
+    runs: int
 
 
-def summarise_sweep(spec: SweepSpec, write: bool = True, compare: tuple[str, str] | None = None
-                    ) -> tuple[list[dict[str, Any]], list[tuple[SweepRun, str]]]:
-    """The summary table's records (:func:`koi_sb3.runs.summary.summarise_runs`) over the spec's runs, each with the
-    IQMs of its scores (``intervals``: :func:`koi_sb3.runs.statistics.record_intervals`), and the failed runs with
-    their error's last line. With ``write``, ROOT/summary.json and ROOT/learning_curves.png. ``compare``
-    ``(method, baseline)``: the probability of improvement per task on final success and on the mean over the
-    evaluations, deployed and actor alone (:func:`koi_sb3.runs.statistics.compare_records`), in summary.json's
-    ``comparisons`` (:func:`read_comparisons`).
+def summarise_sweep(spec: SweepSpec, write: bool = True, compare: Sequence[tuple[str, str]] = (),
+                    finished_only: bool = False, reps: int = 2000) -> SweepSummary:
+    """The summary table's records (:func:`koi_sb3.runs.summary.summarise_runs`) over the spec's runs so far, each
+    with the IQMs of its scores over its *finished* seeds (``intervals``: :func:`koi_sb3.runs.statistics.\
+record_intervals`; ``finished_seed_ids``): a run still going would count its last evaluation as its final one.
+    Each ``(method, baseline)`` of ``compare`` adds the probability of improvement per task on final success and
+    on the mean over the evaluations, deployed and actor alone, over finished runs
+    (:func:`koi_sb3.runs.statistics.compare_records`). ``finished_only``: the records too hold finished runs only.
+    With ``write``, ROOT/summary.json and ROOT/learning_curves.png.
     """
     from koi_sb3.runs.statistics import SCORES, compare_records, record_intervals
     from koi_sb3.runs.summary import report_steps_for, summarise_runs
 
     runs = spec.runs()
+    statuses = {run.run_dir: run_status(run.run_dir) for run in runs}
     groups: dict[tuple[str, str], list[Path]] = {}
+    finished_groups: dict[tuple[str, str], list[Path]] = {}
     for run in runs:
         groups.setdefault((run.config.task, run.label), []).append(run.run_dir)
-    records = summarise_runs(groups, report_steps_for(max(run.config.steps for run in runs)))
+        if statuses[run.run_dir] == "done":
+            finished_groups.setdefault((run.config.task, run.label), []).append(run.run_dir)
+    report_steps = report_steps_for(max(run.config.steps for run in runs))
+    finished_records = summarise_runs(finished_groups, report_steps)
+    records = summarise_runs(finished_groups if finished_only else groups, report_steps)
+    finished_by_key = {(r["task"], r["method"]): r for r in finished_records}
     for record in records:
-        record["intervals"] = record_intervals(record, reps=2000)
-    comparisons = [] if compare is None else [
-        row for score in SCORES.values() for row in compare_records(records, *compare, score=score)]
+        done = finished_by_key.get((record["task"], record["method"]))
+        record["finished_seed_ids"] = [] if done is None else done["seed_ids"]
+        record["intervals"] = (record_intervals(done, reps=reps) if done is not None
+                               else dict.fromkeys(SCORES))
+    comparisons = [row for method, baseline in compare for score in SCORES.values()
+                   for row in compare_records(finished_records, method, baseline, score=score, reps=reps)]
     failed = []
     for run in runs:
-        if run_status(run.run_dir) == "failed":
+        if statuses[run.run_dir] == "failed":
             lines = (run.run_dir / "error.txt").read_text().strip().splitlines()
             failed.append((run, lines[-1] if lines else "unknown error"))
+    finished = sum(status == "done" for status in statuses.values())
     if write and records:
         from koi_sb3.runs.plots import plot_learning_curves
 
@@ -394,8 +412,8 @@ def summarise_sweep(spec: SweepSpec, write: bool = True, compare: tuple[str, str
         evaluated = [run.run_dir for run in runs if (run.run_dir / "evaluations.csv").is_file()]
         plot_learning_curves(evaluated, spec.root / "learning_curves.png", spec.root / "learning_curves.csv",
                              label_of=lambda run_dir, _: labels[run_dir])
-        payload = {"records": records, "comparisons": comparisons,
+        payload = {"records": records, "comparisons": comparisons, "runs": {"finished": finished, "in_spec": len(runs)},
                    "failed": [{"run_dir": str(run.run_dir), "error": error} for run, error in failed]}
         atomic_write_text(spec.root / "summary.json", json.dumps(payload, indent=1) + "\n")
-    return records, failed
+    return SweepSummary(records, comparisons, failed, finished, len(runs))
 
