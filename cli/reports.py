@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from koi_sb3_cli.app import (
@@ -18,6 +18,9 @@ from koi_sb3_cli.app import (
 )
 from rich.markup import escape
 from rich.table import Table
+
+if TYPE_CHECKING:
+    from koi_sb3.runs.sweep import SweepSpec
 
 
 @friendly_errors
@@ -142,7 +145,7 @@ def sweep(
 ) -> None:
     """Run every combination of a spec's [grid] (or of each [[grid]]), each a `koi-sb3 train` run directory,
     then summarise."""
-    from koi_sb3.runs.sweep import BACKENDS, load_spec, run_status, run_sweep, summarise_sweep
+    from koi_sb3.runs.sweep import BACKENDS, load_spec, run_status, run_sweep
 
     if backend not in BACKENDS:
         raise ValueError(f"unknown --backend {backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -173,7 +176,15 @@ def sweep(
 
         run_sweep(runs, backend=backend, workers=workers or spec.workers, address=address,  # type: ignore[arg-type]
                   gpus_per_run=gpus_per_run, on_finish=report)
-    labels = {run.label for run in runs}
+    print_sweep_summary(spec, compare)
+
+
+def print_sweep_summary(spec: SweepSpec, compare: tuple[str, str] | None) -> None:
+    """Summarise a sweep's runs so far (:func:`koi_sb3.runs.sweep.summarise_sweep`) and print the tables; exit 1
+    when a run failed."""
+    from koi_sb3.runs.sweep import summarise_sweep
+
+    labels = {run.label for run in spec.runs()}
     if compare is not None and not set(compare) <= labels:
         raise ValueError(f"--compare {' '.join(compare)}: the spec's settings are {', '.join(sorted(labels))}")
     found = summarise_sweep(spec, compare=[compare] if compare is not None else [])
