@@ -213,9 +213,10 @@ def bc_screen_table(data: dict[str, Any]) -> str:
 def sweep_table(data: dict[str, Any]) -> str:
     """benchmarks/sweep_results.py: per task and setting, each seed's BC and final success and the IQMs over seeds
     with their 95% intervals; then the probability of improvement of each comparison asked for."""
+    from koi_sb3.runs.statistics import SCORES, Interval
 
     def cell(interval: dict[str, float] | None) -> str:
-        return "-" if interval is None else f"{interval['point']:.2f} [{interval['low']:.2f}, {interval['high']:.2f}]"
+        return "-" if interval is None else Interval(**interval).cell()
 
     def per_seed(record: dict[str, Any], key: str) -> str:
         order = sorted(range(len(record["seed_ids"])), key=lambda i: record["seed_ids"][i])
@@ -229,9 +230,7 @@ def sweep_table(data: dict[str, Any]) -> str:
                      f"| {per_seed(r, 'final_per_seed')} | {cell(intervals['final'])} "
                      f"| {cell(intervals['actor final'])} | {cell(intervals['all evaluations'])} |")
     if data["comparisons"]:
-        names = {"final_per_seed": "final", "mean_success_per_seed": "mean over the evaluations",
-                 "actor_final_per_seed": "actor alone final",
-                 "actor_mean_success_per_seed": "actor alone, mean over the evaluations"}
+        names = {key: name for name, key in SCORES.items()}
         lines += ["", "| task | method vs baseline | score | seeds | paired | P(method ahead) [95% CI] | decided |",
                   "|" + "---|" * 7]
         for c in data["comparisons"]:
